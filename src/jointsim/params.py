@@ -1,0 +1,112 @@
+"""Validated parameter dataclasses: every field carries its unit and allowed range.
+
+A section of a scenario file maps onto one frozen dataclass; `from_mapping` refuses unknown keys,
+wrong types and out-of-range values with a message naming where the value came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any, TypeVar
+
+from .errors import ScenarioError
+
+T = TypeVar("T")
+
+_KINDS = {float: "a number", int: "an integer", bool: "true or false", str: "a string"}
+
+
+def param(
+    default: Any,
+    *,
+    unit: str = "",
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    choices: tuple[str, ...] | None = None,
+    kind: type | None = None,
+    doc: str = "",
+) -> Any:
+    """A dataclass field with a unit, a range [lo, hi] (or (lo, hi] if lo_open) and a doc string.
+
+    `kind` is needed only when the default is None (an optional value)."""
+    meta = {
+        "unit": unit,
+        "lo": lo,
+        "hi": hi,
+        "lo_open": lo_open,
+        "choices": choices,
+        "kind": kind or type(default),
+        "doc": doc,
+    }
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _range_text(meta: Mapping[str, Any]) -> str:
+    if meta["choices"]:
+        return "one of " + ", ".join(meta["choices"])
+    lo, hi = meta["lo"], meta["hi"]
+    left = "(" if meta["lo_open"] else "["
+    lo_text = "-inf" if lo is None else f"{lo:g}"
+    hi_text = "inf" if hi is None else f"{hi:g}"
+    unit = f" {meta['unit']}" if meta["unit"] else ""
+    return f"in {left}{lo_text}, {hi_text}]{unit}"
+
+
+def check_value(name: str, value: Any, meta: Mapping[str, Any], where: str) -> Any:
+    """Return `value` converted to the field's kind, or raise ScenarioError naming the field."""
+    kind = meta["kind"]
+    if value is None and meta.get("optional", False):
+        return None
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+        raise ScenarioError(
+            f"{where}: '{name}' must be {_KINDS.get(kind, kind.__name__)}, got {value!r}"
+        )
+    if kind is float and not math.isfinite(value):
+        raise ScenarioError(f"{where}: '{name}' must be finite, got {value!r}")
+    ok = True
+    if meta["choices"]:
+        ok = value in meta["choices"]
+    elif kind in (int, float):
+        lo, hi = meta["lo"], meta["hi"]
+        if lo is not None:
+            ok = value > lo if meta["lo_open"] else value >= lo
+        if hi is not None:
+            ok = ok and value <= hi
+    if not ok:
+        raise ScenarioError(f"{where}: '{name}' = {value!r} is not allowed; it must be "
+                            f"{_range_text(meta)}")
+    return value
+
+
+def from_mapping(cls: type[T], values: Mapping[str, Any], where: str) -> T:
+    """Build the dataclass `cls` from a mapping, checking every key against the field list."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ScenarioError(
+            f"{where}: unknown key '{unknown[0]}'; allowed keys: {', '.join(sorted(fields))}"
+        )
+    checked = {}
+    for name, value in values.items():
+        meta = dict(fields[name].metadata)
+        meta["optional"] = fields[name].default is None
+        checked[name] = check_value(name, value, meta, where)
+    return cls(**checked)
+
+
+def to_mapping(obj: Any) -> dict[str, Any]:
+    """The dataclass as a plain dict, dropping None (TOML has no null)."""
+    return {k: v for k, v in dataclasses.asdict(obj).items() if v is not None}
+
+
+def describe(cls: type) -> list[tuple[str, Any, str, str]]:
+    """(name, default, allowed range, doc) for every field: used to document scenario keys."""
+    rows = []
+    for f in dataclasses.fields(cls):
+        rows.append((f.name, f.default, _range_text(f.metadata), f.metadata.get("doc", "")))
+    return rows
