@@ -123,6 +123,7 @@ def parse_scenario(raw: Mapping[str, Any], source: Path, base_dir: Path) -> Scen
         raise ScenarioError(f"{where} [controller]: unknown key '{others[0]}' (parameters of the "
                             f"chosen controller go in [controller.{name}])")
     params = from_mapping(CONTROLLERS[name][0], params_raw, f"{where} [controller.{name}]")
+    _check_consistency(sections, where)
     return Scenario(
         source=where,
         name=str(raw.get("name", source.stem)),
@@ -131,6 +132,15 @@ def parse_scenario(raw: Mapping[str, Any], source: Path, base_dir: Path) -> Scen
         controller_params=params,
         **sections,
     )
+
+
+def _check_consistency(sections: Mapping[str, Any], where: str) -> None:
+    """Checks that involve more than one key: target ordering, control period vs time step."""
+    try:
+        build_joint(sections["joint"])
+        sections["run"].substeps()
+    except ScenarioError as exc:
+        raise ScenarioError(f"{where} {exc}") from None
 
 
 def load_scenario(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Scenario:
@@ -210,7 +220,6 @@ def build_bench(scenario: Scenario) -> Bench:
     profile = two_stage_profile(scenario.tool, law, scenario.joint.first_target_Nm,
                                 scenario.joint.final_target_Nm)
     run = scenario.run
-    run.substeps()
     context = DesignContext(plant=train.parameters(), law=law,
                             screw_inertia_kgm2=scenario.joint.screw_inertia_kgm2,
                             period_s=1.0 / run.control_rate_Hz, delay_samples=run.delay_samples)

@@ -1,0 +1,64 @@
+"""The ideal joint in MuJoCo: the tool turning a real screw whose torque law acts through
+mjcb_passive. The coupling's constraint torque is the torque the tool should feel; it checks the
+analytic T_ideal = J_s dw_t/dt + T(theta_t) against a simulation of the real thing."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from . import callbacks
+from .drivetrain import INTEGRATORS, compile_model, dof_inertia
+from .errors import ModelError
+from .screw import JointLaw
+from .tool import SpeedProfile
+
+IDEAL_JOINT_XML = Path(__file__).resolve().parents[2] / "models" / "ideal_joint.xml"
+
+
+@dataclass(frozen=True)
+class IdealJointRun:
+    """Signals at every physics step (SI): the tool-felt torque is the coupling's constraint
+    torque on the screw."""
+
+    time_s: np.ndarray
+    screw_angle_rad: np.ndarray
+    screw_speed_rad_s: np.ndarray
+    felt_torque_Nm: np.ndarray
+    screw_inertia_kgm2: float
+
+
+def _joint(model: mujoco.MjModel, name: str, path: Path) -> int:
+    index = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+    if index < 0:
+        raise ModelError(f"{path}: no joint named '{name}'")
+    return index
+
+
+def simulate_ideal_joint(law: JointLaw, profile: SpeedProfile, path: Path = IDEAL_JOINT_XML,
+                         timestep_s: float = 1e-5, integrator: str = "RK4") -> IdealJointRun:
+    """Drive the tool of the ideal-joint model along `profile` and record the felt torque."""
+    model = compile_model(path)
+    model.opt.timestep = timestep_s
+    model.opt.integrator = INTEGRATORS[integrator]
+    tool, screw = _joint(model, "tool", path), _joint(model, "screw", path)
+    n_steps = int(round(profile.duration_s / timestep_s))
+    drive = callbacks.ToolDrive(model, tool, profile, n_steps)
+    screw_dof, screw_qpos = int(model.jnt_dofadr[screw]), int(model.jnt_qposadr[screw])
+    inertia = dof_inertia(model, screw_dof)
+    d = mujoco.MjData(model)
+    drive.start(d)
+    d.qvel[screw_dof] = d.qvel[drive.dof]
+    out = np.zeros((n_steps, 4))
+    with callbacks.installed(passive=callbacks.screw_law_force(screw_dof, screw_qpos, law)):
+        for step in range(n_steps):
+            drive.apply(d, step)
+            mujoco.mj_step(model, d)
+            # after mj_step, qfrc_constraint is the one of the last evaluation at d.time - dt
+            mujoco.mj_forward(model, d)
+            out[step] = (d.time, d.qpos[screw_qpos], d.qvel[screw_dof],
+                         d.qfrc_constraint[screw_dof])
+    return IdealJointRun(out[:, 0], out[:, 1], out[:, 2], out[:, 3], inertia)
