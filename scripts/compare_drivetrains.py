@@ -1,0 +1,61 @@
+"""Run the default scenario on every shipped drivetrain with one controller and compare.
+
+    .venv/bin/python scripts/compare_drivetrains.py [--controller lqg] [--set SECTION.KEY=VALUE]...
+
+Prints one row per drivetrain: run status, max |T_m - T_ideal| after snug (the R1 quantity),
+peak voltage, share of saturated samples, peak current, and the two-mass reduction error the
+controller was designed with. Drivetrains: models/test_joint.xml and models/drivetrains/*/*.xml.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from jointsim.errors import JointsimError
+from jointsim.metrics import R1_FRACTION
+from jointsim.runs import run_scenario
+from jointsim.scenario import MODELS_DIR, load_scenario, with_choices
+
+
+def shipped_drivetrains() -> list[Path]:
+    return [MODELS_DIR / "test_joint.xml", *sorted((MODELS_DIR / "drivetrains").glob("*/*.xml"))]
+
+
+def compare(controller: str, overrides: list[str]) -> list[str]:
+    header = (f"{'drivetrain':<14s} {'status':<10s} {'max err':>9s} {'R1':>4s} {'peak V':>7s} "
+              f"{'sat':>6s} {'peak A':>7s} {'2-mass err':>10s}  message")
+    rows = [f"controller {controller}; max err = max |T_m - T_ideal| after snug (Nm)", header]
+    for path in shipped_drivetrains():
+        scenario = with_choices(load_scenario(path, overrides), controller=controller)
+        result = run_scenario(scenario)
+        m = result.metrics
+        plant = result.bench.drivetrain.parameters()
+        r1 = "pass" if m["R1_pass"] else "FAIL"
+        rows.append(
+            f"{path.stem:<14s} {m['status']:<10s} {m['max_torque_error_after_snug_Nm']:9.3f} "
+            f"{r1:>4s} {m['peak_voltage_V']:7.1f} {100 * m['voltage_saturation_fraction']:5.1f}% "
+            f"{m['peak_current_A']:7.1f} {100 * plant.reduction_error:9.2f}%  {m['message']}")
+    limit = R1_FRACTION * load_scenario(overrides=overrides).joint.final_target_Nm
+    rows.append(f"R1 limit {limit:g} Nm")
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--controller", default="lqg", help="controller name (default lqg)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.KEY=VALUE", help="override a default-scenario value")
+    args = parser.parse_args()
+    try:
+        for row in compare(args.controller, args.overrides):
+            print(row, flush=True)
+    except JointsimError as exc:
+        print(f"compare_drivetrains: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
