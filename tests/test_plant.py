@@ -154,3 +154,14 @@ def test_unstable_gain_is_reported_as_divergence():
     assert result.metrics["diverged"] is True
     assert result.trace.sim_time_s < 0.4
     assert math.isfinite(result.metrics["peak_current_A"])
+
+
+def test_unstable_physics_is_divergence_and_writes_no_mujoco_log(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = run_scenario(load_scenario(overrides=[
+        "controller.name=\"pid\"", "controller.pid.kp_V_per_rad=1e8",
+        "run.divergence_error_Nm=1e300", "run.timestep_s=1e-3", "run.control_rate_Hz=1000",
+        "run.integrator=\"Euler\""]))
+    assert result.trace.status == "diverged" and "MuJoCo" in result.trace.message
+    assert list(tmp_path.iterdir()) == []
+    assert mujoco.get_mju_user_warning() is None

@@ -30,19 +30,26 @@ class CallbackConflict(RuntimeError):
 
 
 @contextlib.contextmanager
-def installed(**callbacks: Callable | None) -> Iterator[None]:
-    """Install the given MuJoCo callbacks (act_dyn, passive, sensor) for the duration of a block."""
+def installed(**callbacks: Callable | None) -> Iterator[list[str]]:
+    """Install the given MuJoCo callbacks (act_dyn, passive, sensor) for the duration of a block.
+
+    Yields the list of MuJoCo warnings raised inside the block: they are collected instead of
+    being printed and appended to MUJOCO_LOG.TXT in the working directory."""
     wanted = {name: fn for name, fn in callbacks.items() if fn is not None}
     busy = [name for name, (_, get) in _SETTERS.items() if get() is not None]
     if busy:
         raise CallbackConflict(f"MuJoCo callbacks already installed: {', '.join(busy)}")
+    warnings: list[str] = []
+    previous_warning = mujoco.get_mju_user_warning()
     try:
+        mujoco.set_mju_user_warning(warnings.append)
         for name, fn in wanted.items():
             _SETTERS[name][0](fn)
-        yield
+        yield warnings
     finally:
         for name in wanted:
             _SETTERS[name][0](None)
+        mujoco.set_mju_user_warning(previous_warning)
 
 
 def circuit_dynamics(actuator: int, circuit: ArmatureCircuit) -> Callable:

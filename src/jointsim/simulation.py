@@ -20,8 +20,9 @@ import numpy as np
 from . import callbacks
 from .circuit import ArmatureCircuit
 from .controllers import Controller
-from .drivetrain import INTEGRATORS, Drivetrain
+from .drivetrain import INTEGRATORS, Drivetrain, tendon_coefficients
 from .errors import ScenarioError
+from .linearise import preload_state
 from .params import param
 from .screw import JointLaw, ideal_torque
 from .sensors import SensorModel
@@ -66,17 +67,6 @@ class Bench:
     run: RunSettings
 
 
-def _fixed_tendon_coefficients(model: mujoco.MjModel, tendon: int) -> np.ndarray:
-    """Tendon length = coefficients @ qpos, for a fixed tendon (joints only)."""
-    coef = np.zeros(model.nq)
-    start = model.tendon_adr[tendon]
-    for w in range(start, start + model.tendon_num[tendon]):
-        if model.wrap_type[w] != mujoco.mjtWrap.mjWRAP_JOINT:
-            raise ScenarioError("tendon 'spring' must be a <fixed> tendon of joints")
-        coef[model.jnt_qposadr[model.wrap_objid[w]]] += model.wrap_prm[w]
-    return coef
-
-
 class _Recorder:
     """Preallocated buffers for the physics-step and control-sample signals."""
 
@@ -114,16 +104,16 @@ class _Recorder:
 
 
 def initial_state(bench: Bench, d: mujoco.MjData) -> float:
-    """Put the bench at rest at t = 0 (preloaded if asked) and return the matching voltage (V)."""
-    train, plant = bench.drivetrain, bench.drivetrain.parameters()
+    """Put the bench at rest at t = 0 (preloaded if asked) and return the matching voltage (V).
+
+    Preloaded: every mass sits where its tendons balance with the spring giving T(0)."""
     d.time = 0.0
     if not bench.run.preload:
         return 0.0
-    torque = float(bench.law.torque(0.0))
-    d.qpos[train.rotor_qpos] = torque / plant.spring_stiffness_Nm_per_rad
-    current = torque / (plant.torque_constant_Nm_per_A * plant.gear_ratio)
-    d.act[train.current_act] = current
-    return plant.resistance_ohm * current
+    point = preload_state(bench.drivetrain, float(bench.law.torque(0.0)))
+    d.qpos[:] = point.qpos
+    d.act[bench.drivetrain.current_act] = point.current_A
+    return point.voltage_V
 
 
 Listener = Callable[[Trace], None]
@@ -146,7 +136,7 @@ def simulate(bench: Bench, listener: Listener | None = None,
     circuit = ArmatureCircuit(plant.resistance_ohm, plant.inductance_H,
                               plant.torque_constant_Nm_per_A, plant.voltage_limit_V)
     drive = callbacks.ToolDrive(model, train.tool_joint, bench.profile, n_samples * substeps)
-    spring_coef = _fixed_tendon_coefficients(model, train.spring_tendon)
+    spring_coef = tendon_coefficients(model, train.spring_tendon)  # hinges: dof = qpos
     k_s = plant.spring_stiffness_Nm_per_rad
     ideal_at_samples = _ideal_torque_at(bench, n_samples * substeps, substeps)
     d = mujoco.MjData(model)
@@ -161,8 +151,9 @@ def simulate(bench: Bench, listener: Listener | None = None,
     with callbacks.installed(
         act_dyn=callbacks.circuit_dynamics(motor, circuit),
         sensor=callbacks.bench_sensors((sensor_adr["current"], current_adr),
-                                       (sensor_adr["spring_torque"], train.spring_tendon, k_s)),
-    ):
+                                       (sensor_adr["spring_torque"], train.transducer_tendon,
+                                        train.transducer_stiffness_Nm_per_rad)),
+    ) as warnings:
         try:
             step = sent = 0
             for sample in range(n_samples):
@@ -181,7 +172,7 @@ def simulate(bench: Bench, listener: Listener | None = None,
                 held = command
                 status, message = _check_health(d, spring_coef @ d.qpos * k_s
                                                 - ideal_at_samples[sample + 1],
-                                                run.divergence_error_Nm)
+                                                run.divergence_error_Nm, warnings)
                 if status != "completed":
                     break
                 if listener is not None and (sample + 1) % chunk_samples == 0:
@@ -227,12 +218,14 @@ def _measure(bench: Bench, model: mujoco.MjModel, d: mujoco.MjData):
                                  data[adr["motor_speed"]], data[adr["spring_torque"]])
 
 
-def _check_health(d: mujoco.MjData, torque_error_Nm: float, bound_Nm: float) -> tuple[str, str]:
+def _check_health(d: mujoco.MjData, torque_error_Nm: float, bound_Nm: float,
+                  warnings: list[str]) -> tuple[str, str]:
     """Divergence: a MuJoCo instability warning, a non-finite state or a torque error beyond
     the bound."""
-    if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or \
+    if warnings or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or \
             not math.isfinite(torque_error_Nm) or not np.all(np.isfinite(d.act)):
-        return "diverged", f"unstable physics at t = {d.time:.6f} s"
+        said = f" (MuJoCo: {warnings[0].strip()})" if warnings else ""
+        return "diverged", f"unstable physics at t = {d.time:.6f} s{said}"
     if abs(torque_error_Nm) > bound_Nm:
         return "diverged", (f"torque error {torque_error_Nm:.1f} Nm beyond the divergence bound "
                             f"{bound_Nm:g} Nm at t = {d.time:.6f} s")

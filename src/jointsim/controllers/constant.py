@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from ..params import param
@@ -13,7 +12,8 @@ from .base import Controller, DesignContext
 @dataclass(frozen=True)
 class ConstantParams:
     voltage_V: float = param(0.0, unit="V", lo=-1e4, hi=1e4, doc="voltage before the step")
-    step_time_s: float = param(math.inf, unit="s", lo=0.0, doc="when the step happens")
+    step_time_s: float = param(None, unit="s", lo=0.0, kind=float,
+                               doc="when the step happens; none: no step")
     step_voltage_V: float = param(0.0, unit="V", lo=-1e4, hi=1e4, doc="voltage after the step")
 
 
@@ -27,4 +27,5 @@ class ConstantController(Controller):
 
     def update(self, measurement: Measurement) -> float:
         p = self.params
-        return p.step_voltage_V if measurement.time_s >= p.step_time_s else p.voltage_V
+        stepped = p.step_time_s is not None and measurement.time_s >= p.step_time_s
+        return p.step_voltage_V if stepped else p.voltage_V
