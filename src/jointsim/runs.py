@@ -1,4 +1,5 @@
-"""Run a scenario end to end and write its results: metrics.json, trace.csv, scenario.toml.
+"""Run a scenario end to end and write its results: metrics.json, trace.csv, scenario.toml and
+the rerun recording run.rrd (see recording.py).
 
 Files are written whatever the run's outcome, so a run that diverged or was interrupted still
 leaves what it produced.
@@ -9,13 +10,14 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .metrics import compute_metrics
 from .scenario import Scenario, build_bench, resolved_toml
-from .simulation import Bench, simulate
+from .simulation import Bench, Listener, simulate
 from .trace import Trace
 
 
@@ -27,10 +29,14 @@ class RunResult:
     metrics: dict[str, Any]
 
 
-def run_scenario(scenario: Scenario) -> RunResult:
-    """Build the bench, simulate it and compute the metrics."""
+def run_scenario(scenario: Scenario, stream: Callable[[Bench], Listener] | None = None,
+                 chunk_samples: int = 1000) -> RunResult:
+    """Build the bench, simulate it and compute the metrics. `stream`, if given, is called with
+    the built bench and returns a listener that gets the trace in chunks while the run goes on
+    (live viewing)."""
     bench = build_bench(scenario)
-    trace = simulate(bench)
+    listener = stream(bench) if stream is not None else None
+    trace = simulate(bench, listener=listener, chunk_samples=chunk_samples)
     plant = bench.drivetrain.parameters()
     metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,
                               plant.spring_stiffness_Nm_per_rad, plant.voltage_limit_V)
@@ -59,11 +65,18 @@ def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
     path.write_text(json.dumps(safe, indent=2) + "\n")
 
 
-def write_run(result: RunResult, out_dir: Path) -> list[Path]:
-    """Write the run's files into `out_dir` (created) and return their paths."""
+def write_run(result: RunResult, out_dir: Path, rrd: bool = True) -> list[Path]:
+    """Write the run's files into `out_dir` (created) and return their paths; `rrd`: also the
+    rerun recording run.rrd (off when a live session already wrote it, or with --no-rrd)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "scenario.toml", out_dir / "trace.csv", out_dir / "metrics.json"]
     paths[0].write_text(resolved_toml(result.scenario))
     result.trace.write_csv(paths[1])
     write_metrics(paths[2], result.metrics)
+    if rrd:
+        from .recording import RRD_NAME, write_recording  # rerun is imported only when needed
+
+        paths.append(out_dir / RRD_NAME)
+        write_recording(result.bench, result.trace, result.scenario.joint.final_target_Nm,
+                        paths[-1], name=result.scenario.name)
     return paths
