@@ -19,7 +19,7 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from jointsim import recording
+from jointsim import recording, viewer
 from jointsim.cli import build_parser, main
 from jointsim.runs import run_scenario, write_run
 from jointsim.scenario import load_scenario
@@ -452,11 +452,11 @@ def test_live_stream_reaches_a_viewer_on_loopback(tmp_path):
     streamed with --connect arrives there complete."""
     port = _free_loopback_port()
     received = tmp_path / "received.rrd"
-    server = subprocess.Popen(recording.rerun_command() + [
+    server = subprocess.Popen(viewer.rerun_command() + [
         "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        recording._wait_for_port(port, server)
+        viewer._wait_for_port(port, server)
         xml = tmp_path / "three_body.xml"
         xml.write_text(THREE_BODY_XML)
         out = tmp_path / "run"
@@ -472,22 +472,22 @@ def test_live_stream_reaches_a_viewer_on_loopback(tmp_path):
 
 def test_viewer_commands_bind_to_loopback_only():
     for serve in (False, True):
-        cmd = recording.viewer_command("x.rrd", serve=serve)
+        cmd = viewer.viewer_command("x.rrd", serve=serve)
         assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
-    assert "--serve-web" in recording.viewer_command(serve=True)
+    assert "--serve-web" in viewer.viewer_command(serve=True)
 
 
 def test_connect_addresses():
-    assert recording.grpc_url("9877") == "rerun+http://127.0.0.1:9877/proxy"
-    assert recording.grpc_url("host:9877") == "rerun+http://host:9877/proxy"
+    assert viewer.grpc_url("9877") == "rerun+http://127.0.0.1:9877/proxy"
+    assert viewer.grpc_url("host:9877") == "rerun+http://host:9877/proxy"
     url = "rerun+http://10.0.0.2:9876/proxy"
-    assert recording.grpc_url(url) == url
+    assert viewer.grpc_url(url) == url
     with pytest.raises(recording.RecordingError, match="--connect"):
-        recording.grpc_url("not an address")
+        viewer.grpc_url("not an address")
 
 
 def test_live_flags_exclude_each_other():
     with pytest.raises(SystemExit):
         build_parser().parse_args(["run", "--spawn", "--serve"])
     args = build_parser().parse_args(["run", "--no-rrd"])
-    assert args.no_rrd and recording.live_session(args, "x", Path("out")) is None
+    assert args.no_rrd and viewer.live_session(args, "x", Path("out")) is None
