@@ -9,11 +9,17 @@ from typing import Any
 
 from .base import Controller, DesignContext
 from .constant import ConstantController, ConstantParams
+from .ff import FFController, FFParams
+from .ff_current import FFCurrentController, FFCurrentParams
+from .lqg import LQGController, LQGParams
 from .pid import PIDController, PIDParams
 
 CONTROLLERS: dict[str, tuple[type, type[Controller]]] = {
     "constant": (ConstantParams, ConstantController),
     "pid": (PIDParams, PIDController),
+    "ff": (FFParams, FFController),
+    "ff_current": (FFCurrentParams, FFCurrentController),
+    "lqg": (LQGParams, LQGController),
 }
 
 

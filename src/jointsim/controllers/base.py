@@ -8,7 +8,10 @@ Measurement per sample.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
+
+import numpy as np
 
 from ..drivetrain import DrivetrainParameters
 from ..screw import JointLaw
@@ -21,13 +24,20 @@ class DesignContext:
 
     plant: the parameters the controller believes (possibly wrong on purpose, for model-error
     studies); law and screw_inertia_kgm2: the joint to emulate; period_s: sample period;
-    delay_samples: 0 or 1, whether a command takes effect one sample after its measurement."""
+    delay_samples: 0 or 1, whether a command takes effect one sample after its measurement;
+    torque_schedule: an extra reference torque (Nm) as a function of time (s), added to the
+    joint's torque (the torque-step check holds the tool still and steps it); None: none."""
 
     plant: DrivetrainParameters
     law: JointLaw
     screw_inertia_kgm2: float
     period_s: float
     delay_samples: int
+    torque_schedule: Callable[[float], float] | None = None
+
+    def scheduled_torque_Nm(self, time_s: float) -> float:
+        """The extra reference torque at `time_s` (0 without a schedule)."""
+        return 0.0 if self.torque_schedule is None else float(self.torque_schedule(time_s))
 
 
 class Controller(ABC):
@@ -47,6 +57,15 @@ class Controller(ABC):
     @abstractmethod
     def update(self, measurement: Measurement) -> float:
         """The voltage command (V) for this sample."""
+
+    def state_vector(self) -> np.ndarray:
+        """The controller's internal state as a flat vector (for the linear closed-loop analysis
+        of `controllers.analysis`, which differentiates through `update`)."""
+        raise NotImplementedError(f"{type(self).__name__} does not expose its state")
+
+    def set_state_vector(self, state: np.ndarray) -> None:
+        """Restore a state taken by `state_vector`."""
+        raise NotImplementedError(f"{type(self).__name__} does not expose its state")
 
 
 def tool_angle_from_twist(measurement: Measurement, spring_stiffness_Nm_per_rad: float) -> float:

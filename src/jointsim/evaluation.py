@@ -1,0 +1,540 @@
+"""The design study's evaluation: every controller under nominal, model-error and noise conditions,
+and the motor's torque-step check.
+
+Conditions (each case is one full run of the scenario):
+- nominal: the controller designed with the plant's own parameters, sensor noise off;
+- model_error: designed with J_m, R, L, k_m each off by +-10 % (the 16 corners), the scenario's
+  sensors (default: noise on) and seed;
+- noise: exact design, sensor noise on at the scenario's levels, seeds 0..n-1.
+A diverged run is a result (row with diverged = true), never a crash.
+
+`jointsim evaluate` runs the cases in a pool of at most two processes (MuJoCo's callbacks are
+process-global, so each worker builds its own model). Every finished run is appended at once to
+`rows.jsonl` in the output folder; given the same folder again, finished cases are skipped.
+Then `evaluate.csv`, `evaluate.json` and the results table are written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import csv
+import itertools
+import json
+import math
+import multiprocessing
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .controllers import CONTROLLERS, build_controller
+from .errors import ScenarioError
+from .metrics import R1_FRACTION, R2_LIMIT_DEG, compute_metrics
+from .scenario import (
+    Scenario,
+    build_bench,
+    load_scenario,
+    resolved_toml,
+    shortcut_overrides,
+    with_choices,
+)
+from .simulation import Bench, simulate
+from .tool import SpeedProfile
+
+CONDITIONS = ("nominal", "model_error", "noise")
+ERROR_PARAMETERS = (("rotor_inertia_kgm2", "J_m"), ("resistance_ohm", "R"),
+                    ("inductance_H", "L"), ("torque_constant_Nm_per_A", "k_m"))
+MODEL_ERROR = 0.10
+CORNERS = tuple(itertools.product((-1, 1), repeat=len(ERROR_PARAMETERS)))
+ROW_KEYS = ("controller", "joint", "rate_hz", "delay_samples", "condition", "case", "diverged")
+
+
+@dataclass(frozen=True)
+class Case:
+    """One run of the evaluation matrix."""
+
+    controller: str
+    joint: str
+    rate_hz: float
+    delay_samples: int
+    condition: str
+    case: str
+
+    @property
+    def key(self) -> str:
+        return (f"{self.controller}|{self.joint}|{self.rate_hz:g}|{self.delay_samples}|"
+                f"{self.condition}|{self.case}")
+
+
+def corner_label(signs: Sequence[int]) -> str:
+    """e.g. 'J_m+10% R-10% L+10% k_m-10%'."""
+    pct = round(100 * MODEL_ERROR)
+    return " ".join(f"{short}{'+' if s > 0 else '-'}{pct}%"
+                    for (_, short), s in zip(ERROR_PARAMETERS, signs, strict=True))
+
+
+def corner_factors(label: str) -> dict[str, float]:
+    """The DrivetrainParameters.scaled factors of a corner label."""
+    factors = {}
+    for (name, short), part in zip(ERROR_PARAMETERS, label.split(), strict=True):
+        sign = 1.0 if part[len(short)] == "+" else -1.0
+        factors[name] = 1.0 + sign * MODEL_ERROR
+    return factors
+
+
+def build_matrix(controllers: Sequence[str], joints: Sequence[str], rates: Sequence[float],
+                 delays: Sequence[int], conditions: Sequence[str], n_corners: int,
+                 n_seeds: int) -> list[Case]:
+    """Every case, in table order."""
+    cases = []
+    for name, joint, rate, delay in itertools.product(controllers, joints, rates, delays):
+        for condition in conditions:
+            if condition == "nominal":
+                labels = ["exact model, no noise"]
+            elif condition == "model_error":
+                labels = [corner_label(c) for c in CORNERS[:n_corners]]
+            else:
+                labels = [f"seed {s}" for s in range(n_seeds)]
+            cases += [Case(name, joint, rate, delay, condition, label) for label in labels]
+    return cases
+
+
+def case_scenario(base: Scenario, case: Case) -> Scenario:
+    """The base scenario with the case's controller, joint, timing, sensors and seed."""
+    scenario = with_choices(base, joint=case.joint, controller=case.controller)
+    run = replace(scenario.run, control_rate_Hz=case.rate_hz, delay_samples=case.delay_samples)
+    sensors = scenario.sensors
+    if case.condition == "nominal":
+        sensors = replace(sensors, noise=False)
+    elif case.condition == "noise":
+        sensors = replace(sensors, noise=True)
+        run = replace(run, seed=int(case.case.split()[-1]))
+    return replace(scenario, run=run, sensors=sensors)
+
+
+def redesign(bench: Bench, name: str, params: Any, factors: dict[str, float]) -> None:
+    """Give the bench a controller designed with scaled (wrong) plant parameters."""
+    context = bench.controller.context
+    believed = replace(context, plant=context.plant.scaled(**factors))
+    bench.controller = build_controller(name, params, believed)
+
+
+def run_case(base: Scenario, case: Case) -> dict[str, Any]:
+    """Simulate one case and return its row (the metrics.json keys plus the case fields)."""
+    scenario = case_scenario(base, case)
+    bench = build_bench(scenario)
+    if case.condition == "model_error":
+        redesign(bench, scenario.controller, scenario.controller_params,
+                  corner_factors(case.case))
+    trace = simulate(bench)
+    plant = bench.drivetrain.parameters()
+    metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,
+                              plant.spring_stiffness_Nm_per_rad, plant.voltage_limit_V)
+    return {**asdict(case), **metrics, "key": case.key}
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _from_json(value: Any) -> Any:
+    return float("nan") if value is None else value
+
+
+class RowStore:
+    """Append-only rows.jsonl: one finished case per line, flushed at once."""
+
+    def __init__(self, out_dir: Path):
+        self.path = out_dir / "rows.jsonl"
+
+    def load(self) -> dict[str, dict[str, Any]]:
+        """The finished rows by case key; a line cut short by an interruption is dropped from
+        the file (that case runs again)."""
+        rows, kept, dropped = {}, [], False
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    dropped = True
+                    continue
+                kept.append(line)
+                rows[row["key"]] = {k: _from_json(v) for k, v in row.items()}
+            if dropped:
+                self.path.write_text("".join(line + "\n" for line in kept))
+        return rows
+
+    def append(self, row: dict[str, Any]) -> None:
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps({k: _json_safe(v) for k, v in row.items()}) + "\n")
+            fh.flush()
+
+
+def _check_configuration(out_dir: Path, configuration: dict[str, Any]) -> None:
+    """Refuse to mix rows of a different evaluation into an existing folder."""
+    path = out_dir / "configuration.json"
+    if path.exists():
+        previous = json.loads(path.read_text())
+        if previous != configuration:
+            raise ScenarioError(f"{out_dir}: holds an evaluation of a different scenario or "
+                                f"options (see {path}); use another --out folder")
+    else:
+        path.write_text(json.dumps(configuration, indent=2) + "\n")
+
+
+def run_matrix(base: Scenario, cases: Sequence[Case], out_dir: Path, workers: int = 2,
+               progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Run every case not yet in out_dir/rows.jsonl and return all rows in `cases` order."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    store = RowStore(out_dir)
+    done = store.load()
+    todo = [c for c in cases if c.key not in done]
+    if len(todo) < len(cases):
+        progress(f"  {len(cases) - len(todo)} of {len(cases)} cases already in {store.path}")
+    workers = max(1, min(2, workers, len(todo)))
+    if todo:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+            futures = {pool.submit(run_case, base, case): case for case in todo}
+            try:
+                for n, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                    row = future.result()
+                    store.append(row)
+                    done[row["key"]] = row
+                    progress(f"  [{n + len(cases) - len(todo)}/{len(cases)}] {row['key']}: "
+                             f"{_outcome(row)}")
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+    return [done[c.key] for c in cases]
+
+
+def _outcome(row: dict[str, Any]) -> str:
+    if row["status"] != "completed":
+        return row["status"]
+    return f"max error {row['max_torque_error_after_snug_Nm']:.3f} Nm"
+
+
+def write_results(rows: Sequence[dict[str, Any]], summary: Sequence[dict[str, Any]],
+                  steps: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
+    """evaluate.csv (one row per run) and evaluate.json (rows, worst cases, torque steps)."""
+    keys = list(ROW_KEYS) + [k for k in rows[0] if k not in ROW_KEYS and k != "key"]
+    csv_path, json_path = out_dir / "evaluate.csv", out_dir / "evaluate.json"
+    with open(csv_path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(keys)
+        for row in rows:
+            writer.writerow([_csv_value(row[k]) for k in keys])
+    clean = [{k: _json_safe(row[k]) for k in keys} for row in rows]
+    document = {"rows": clean,
+                "worst": [{k: _json_safe(v) for k, v in s.items()} for s in summary],
+                "torque_step": [{k: _json_safe(v) for k, v in s.items()} for s in steps]}
+    json_path.write_text(json.dumps(document, indent=2) + "\n")
+    return [csv_path, json_path]
+
+
+def _csv_value(value: Any) -> str:
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def _badness(row: dict[str, Any]) -> float:
+    """Order of worseness: diverged/failed first, then the max error after snug."""
+    if row["status"] != "completed":
+        return math.inf
+    value = row["max_torque_error_after_snug_Nm"]
+    return math.inf if not math.isfinite(value) else value
+
+
+def worst_cases(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (controller, joint, rate, delay, condition): the worst run, with counts."""
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for row in rows:
+        key = tuple(row[k] for k in ROW_KEYS[:5])
+        groups.setdefault(key, []).append(row)
+    summary = []
+    for key, members in groups.items():
+        worst = max(members, key=_badness)
+        summary.append({**dict(zip(ROW_KEYS[:5], key, strict=True)), "runs": len(members),
+                        "diverged_runs": sum(bool(r["diverged"]) for r in members),
+                        "R1_passes": sum(bool(r["R1_pass"]) for r in members),
+                        "R2_passes": sum(bool(r["R2_pass"]) for r in members),
+                        **{k: worst[k] for k in worst if k not in ROW_KEYS[:5] and k != "key"}})
+    return summary
+
+
+def _fmt(value: float, spec: str) -> str:
+    """format(value, spec), or a right-aligned '-' of the same width for a missing value."""
+    if not isinstance(value, float | int) or not math.isfinite(value):
+        return "-".rjust(int(spec.split(".")[0]))
+    return format(value, spec)
+
+
+def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> str:
+    """The terminal table: the worst case of each group, like a results chapter."""
+    head = (f"{'controller':<11}{'joint':<6}{'kHz':>5}{'dly':>4} {'condition':<12}{'runs':>5}"
+            f"{'max err':>9}{'% T_f':>7}{'rms':>7}{'stand':>7}{'peak V':>8}{'sat %':>7}"
+            f"{'peak A':>8}{'R1':>6}{'R2':>6}{'div':>5}  worst case")
+    lines = [f"Worst case per group; errors after snug in Nm, standstill in deg; R1 limit "
+             f"{R1_FRACTION * final_target_Nm:.2f} Nm, R2 limit {R2_LIMIT_DEG:g} deg; "
+             f"R1/R2 = runs passing / runs.", head, "-" * len(head)]
+    for s in summary:
+        n = s["runs"]
+        lines.append(
+            f"{s['controller']:<11}{s['joint']:<6}{s['rate_hz'] / 1e3:>5g}{s['delay_samples']:>4} "
+            f"{s['condition']:<12}{n:>5}{_fmt(s['max_torque_error_after_snug_Nm'], '9.3f')}"
+            f"{_fmt(s['max_torque_error_pct'], '7.2f')}"
+            f"{_fmt(s['rms_torque_error_after_snug_Nm'], '7.3f')}"
+            f"{_fmt(s['standstill_max_angle_error_deg'], '7.3f')}"
+            f"{_fmt(s['peak_voltage_V'], '8.1f')}"
+            f"{_fmt(100 * s['voltage_saturation_fraction'], '7.2f')}"
+            f"{_fmt(s['peak_current_A'], '8.1f')}"
+            f"{s['R1_passes']:>4}/{n:<1}{s['R2_passes']:>4}/{n:<1}{s['diverged_runs']:>5}"
+            f"  {s['case']}{'' if s['status'] == 'completed' else ' (' + s['status'] + ')'}")
+    return "\n".join(lines)
+
+
+def ranking(summary: Sequence[dict[str, Any]]) -> str:
+    """Controllers ordered by their worst max error over every group evaluated."""
+    worst: dict[str, float] = {}
+    for s in summary:
+        worst[s["controller"]] = max(worst.get(s["controller"], 0.0), _badness(s))
+    order = sorted(worst, key=lambda name: worst[name])
+    parts = [f"{i}. {name} ({'diverged' if math.isinf(worst[name]) else f'{worst[name]:.3f} Nm'})"
+             for i, name in enumerate(order, 1)]
+    return "Ranking by worst max error after snug over all groups: " + ", ".join(parts)
+
+
+# ---------------------------------------------------------------- torque-step check
+
+
+@dataclass(frozen=True)
+class ConstantLaw:
+    """A joint law giving the same torque at every angle: with the tool held still, the
+    reference torque is then whatever the torque schedule makes it."""
+
+    torque_Nm: float
+    snug_angle_rad: float = 0.0
+
+    def torque(self, theta_rad: Any) -> np.ndarray:
+        return np.full(np.shape(theta_rad), self.torque_Nm, dtype=float)
+
+    def slope(self, theta_rad: Any) -> np.ndarray:
+        return np.zeros(np.shape(theta_rad))
+
+    def angle_at_torque(self, torque_Nm: float) -> float:
+        raise ValueError("a constant-torque law reaches no target angle")
+
+
+@dataclass(frozen=True)
+class StepSettings:
+    """The torque-step check: tool held still, reference stepped from -> to at step_time_s."""
+
+    from_Nm: float = 0.0
+    to_Nm: float = 50.0
+    step_time_s: float = 0.005
+    duration_s: float = 0.05
+    band: float = 0.02
+
+
+class _Step:
+    """The time-stepped reference torque (picklable, unlike a lambda)."""
+
+    def __init__(self, settings: StepSettings):
+        self.settings = settings
+
+    def __call__(self, time_s: float) -> float:
+        s = self.settings
+        return s.to_Nm - s.from_Nm if time_s >= s.step_time_s else 0.0
+
+
+def step_response(time_s: np.ndarray, torque_Nm: np.ndarray, settings: StepSettings
+                  ) -> dict[str, float]:
+    """Rise time (10-90 %), settling time into the +-band around the target, overshoot (% of
+    the step) and the final error, all measured from the step instant."""
+    s = settings
+    size = s.to_Nm - s.from_Nm
+    after = time_s >= s.step_time_s
+    t, y = time_s[after] - s.step_time_s, (torque_Nm[after] - s.from_Nm) / size
+    def first_crossing(level: float) -> float:
+        above = np.nonzero(y >= level)[0]
+        return float(t[above[0]]) if above.size else math.nan
+    outside = np.nonzero(np.abs(y - 1.0) > s.band)[0]
+    if outside.size == 0:
+        settling = 0.0
+    elif outside[-1] == y.size - 1:
+        settling = math.nan
+    else:
+        settling = float(t[outside[-1] + 1])
+    return {"rise_time_s": first_crossing(0.9) - first_crossing(0.1),
+            "settling_time_s": settling,
+            "overshoot_pct": float(max(0.0, 100.0 * (y.max() - 1.0))),
+            "final_error_Nm": float(torque_Nm[-1] - s.to_Nm)}
+
+
+def torque_step_bench(scenario: Scenario, settings: StepSettings) -> Bench:
+    """The scenario's drivetrain, controller, sensors and timing with the tool held still and
+    the reference torque stepped."""
+    bench = build_bench(scenario)
+    law = ConstantLaw(settings.from_Nm)
+    context = replace(bench.controller.context, law=law, torque_schedule=_Step(settings))
+    bench.controller = build_controller(scenario.controller, scenario.controller_params, context)
+    bench.law = law
+    bench.profile = SpeedProfile([("hold", settings.duration_s, 0.0, 0.0)])
+    size = abs(settings.to_Nm - settings.from_Nm)
+    bench.run = replace(bench.run, divergence_error_Nm=max(bench.run.divergence_error_Nm,
+                                                           2.0 * size))
+    return bench
+
+
+def run_torque_step(scenario: Scenario, settings: StepSettings) -> dict[str, Any]:
+    """Simulate the torque step; the row holds the step metrics and the run's status."""
+    bench = torque_step_bench(scenario, settings)
+    trace = simulate(bench)
+    result = {"controller": scenario.controller, "rate_hz": scenario.run.control_rate_Hz,
+              "delay_samples": scenario.run.delay_samples, "status": trace.status,
+              "diverged": trace.status == "diverged", "from_Nm": settings.from_Nm,
+              "to_Nm": settings.to_Nm}
+    result.update(step_response(trace.fine["time_s"], trace.fine["spring_torque_Nm"], settings))
+    result["peak_voltage_V"] = float(np.abs(trace.fine["voltage_V"]).max())
+    return result
+
+
+def step_table(steps: Sequence[dict[str, Any]]) -> str:
+    head = (f"{'controller':<11}{'kHz':>5}{'dly':>4}{'rise ms':>9}{'settle ms':>11}"
+            f"{'overshoot %':>13}{'final err Nm':>14}{'peak V':>8}  status")
+    lines = [f"Torque step {steps[0]['from_Nm']:g} -> {steps[0]['to_Nm']:g} Nm, tool held "
+             f"still (settling: 2 % band)", head, "-" * len(head)]
+    for s in steps:
+        lines.append(f"{s['controller']:<11}{s['rate_hz'] / 1e3:>5g}{s['delay_samples']:>4}"
+                     f"{_fmt(1e3 * s['rise_time_s'], '9.3f')}"
+                     f"{_fmt(1e3 * s['settling_time_s'], '11.3f')}"
+                     f"{_fmt(s['overshoot_pct'], '13.2f')}{_fmt(s['final_error_Nm'], '14.4f')}"
+                     f"{_fmt(s['peak_voltage_V'], '8.1f')}  {s['status']}")
+    return "\n".join(lines)
+
+
+def _step_case(base: Scenario, name: str, rate: float, delay: int,
+               settings: StepSettings) -> dict[str, Any]:
+    scenario = with_choices(base, controller=name)
+    scenario = replace(scenario, run=replace(scenario.run, control_rate_Hz=rate,
+                                             delay_samples=delay))
+    return run_torque_step(scenario, settings)
+
+
+# ---------------------------------------------------------------- command line
+
+
+def _rate(text: str) -> float:
+    text = text.strip().lower()
+    scale = 1e3 if text.endswith("k") else 1.0
+    try:
+        value = float(text.rstrip("k")) * scale
+    except ValueError:
+        raise ScenarioError(f"--rates: {text!r} is not a rate (e.g. 20k or 20000)") from None
+    if value <= 0:
+        raise ScenarioError(f"--rates: {text!r} must be > 0")
+    return value
+
+
+def _names(text: str, allowed: Sequence[str], option: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in allowed]
+    if bad or not names:
+        raise ScenarioError(f"{option}: {bad[0] if bad else text!r} is not allowed; choose "
+                            f"from {', '.join(allowed)}")
+    return names
+
+
+def add_command(commands: argparse._SubParsersAction) -> None:
+    """`jointsim evaluate` and `jointsim torque-step`."""
+    ev = commands.add_parser("evaluate", help="the study's evaluation matrix of controllers")
+    ev.add_argument("scenario", nargs="?", default=None, help="base scenario TOML")
+    ev.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="SECTION.KEY=VALUE", help="override one base-scenario value")
+    ev.add_argument("--controllers", default="pid,ff,ff_current,lqg")
+    ev.add_argument("--joints", default="hard,soft")
+    ev.add_argument("--rates", default="10k,20k", help="control rates, e.g. 10k,20k")
+    ev.add_argument("--delays", default=None, help="0, 1 or 0,1 (default: the scenario's)")
+    ev.add_argument("--conditions", default=",".join(CONDITIONS))
+    ev.add_argument("--corners", type=int, default=len(CORNERS),
+                    help=f"how many of the {len(CORNERS)} model-error corners")
+    ev.add_argument("--seeds", type=int, default=5, help="noise seeds 0..N-1")
+    ev.add_argument("--workers", type=int, default=2, help="processes (at most 2)")
+    ev.add_argument("--no-torque-step", dest="torque_step", action="store_false",
+                    help="skip the torque-step check")
+    ev.add_argument("--out", type=Path, default=Path("runs/evaluate"),
+                    help="output folder; given again, finished cases are kept")
+    ev.set_defaults(handler=cmd_evaluate)
+    st = commands.add_parser("torque-step", help="the motor check: tool held, torque stepped")
+    st.add_argument("scenario", nargs="?", default=None, help="scenario TOML")
+    st.add_argument("--set", dest="overrides", action="append", default=[],
+                    metavar="SECTION.KEY=VALUE", help="override one scenario value")
+    st.add_argument("--controller", default=None)
+    st.add_argument("--from", dest="from_Nm", type=float, default=0.0, help="Nm before")
+    st.add_argument("--to", dest="to_Nm", type=float, default=50.0, help="Nm after")
+    st.add_argument("--duration", type=float, default=0.05, help="simulated s")
+    st.set_defaults(handler=cmd_torque_step)
+
+
+def _step_settings(from_Nm: float, to_Nm: float, duration_s: float) -> StepSettings:
+    if from_Nm == to_Nm:
+        raise ScenarioError("torque-step: --from and --to must differ")
+    if not 0.01 <= duration_s <= 10.0:
+        raise ScenarioError(f"torque-step: --duration {duration_s:g} s must be in [0.01, 10] s")
+    return StepSettings(from_Nm=from_Nm, to_Nm=to_Nm, duration_s=duration_s)
+
+
+def cmd_torque_step(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario,
+                             shortcut_overrides(controller=args.controller) + args.overrides)
+    result = run_torque_step(scenario, _step_settings(args.from_Nm, args.to_Nm, args.duration))
+    print(step_table([result]))
+    return 0 if result["status"] == "completed" else 1
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    base = load_scenario(args.scenario, args.overrides)
+    controllers = _names(args.controllers, list(CONTROLLERS), "--controllers")
+    joints = _names(args.joints, ("hard", "soft", "stiffest", "custom"), "--joints")
+    conditions = _names(args.conditions, CONDITIONS, "--conditions")
+    rates = [_rate(r) for r in args.rates.split(",") if r.strip()]
+    delays = [base.run.delay_samples] if args.delays is None else \
+        [int(d) for d in _names(args.delays, ("0", "1"), "--delays")]
+    if not 0 <= args.corners <= len(CORNERS) or args.seeds < 0 or args.workers < 1:
+        raise ScenarioError(f"--corners must be in [0, {len(CORNERS)}], --seeds >= 0, "
+                            f"--workers >= 1")
+    cases = build_matrix(controllers, joints, rates, delays, conditions, args.corners,
+                         args.seeds)
+    if not cases:
+        raise ScenarioError("evaluate: the options leave no case to run")
+    for case in cases[:: max(1, len(cases) // len(controllers))]:
+        case_scenario(base, case)  # refuse a bad combination before starting the pool
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    _check_configuration(out, {"scenario": resolved_toml(base), "cases": len(cases),
+                               "options": [controllers, joints, rates, delays, conditions,
+                                           args.corners, args.seeds, args.torque_step]})
+    print(f"jointsim evaluate: {len(cases)} runs into {out}")
+    rows = run_matrix(base, cases, out, args.workers)
+    summary = worst_cases(rows)
+    steps = []
+    if args.torque_step:
+        settings = StepSettings()
+        steps = [_step_case(base, name, rate, delay, settings)
+                 for name, rate, delay in itertools.product(controllers, rates, delays)]
+    paths = write_results(rows, summary, steps, out)
+    print(results_table(summary, base.joint.final_target_Nm))
+    print(ranking(summary))
+    if steps:
+        print(step_table(steps))
+    print(f"  wrote {', '.join(str(p) for p in paths)}")
+    return 0
