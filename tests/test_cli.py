@@ -64,3 +64,11 @@ def test_bad_input_is_one_clear_line(tmp_path, args, text):
     assert proc.returncode == 2
     assert text in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_controller_shortcut_keeps_its_own_set_values(tmp_path):
+    from jointsim.scenario import load_scenario, shortcut_overrides
+
+    overrides = shortcut_overrides(controller="pid") + ["controller.pid.kp_V_per_rad=50.0"]
+    scenario = load_scenario(overrides=overrides)
+    assert scenario.controller == "pid" and scenario.controller_params.kp_V_per_rad == 50.0

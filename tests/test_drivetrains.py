@@ -305,7 +305,10 @@ def test_every_shipped_drivetrain_passes_check_and_runs(path: Path, capsys):
     assert cli.main(["check", str(path)]) == 0
     assert "naming contract and parameters ok" in capsys.readouterr().out
     assert (path.parent / "README.md").is_file() or path == DEFAULT
-    result = run_scenario(load_scenario(path, SHORT))
+    # the default scenario's lqg where its two-mass design applies, pid where it is refused
+    two_mass = load_drivetrain(path).parameters().transducer_at_tool
+    result = run_scenario(load_scenario(path, SHORT + ([] if two_mass else
+                                                       ['controller.name="pid"'])))
     trace, profile = result.trace, result.bench.profile
     assert trace.status == "completed", trace.message
     assert trace.fine["time_s"][-1] == pytest.approx(profile.duration_s, abs=1e-4)
@@ -331,3 +334,13 @@ def test_a_negative_coupling_stiffness_is_named(tmp_path):
     path.write_text(THREE.read_text().replace('stiffness="6.0e4"', 'stiffness="-6.0e4"'))
     with pytest.raises(ModelError, match="tendon 'coupling' stiffness and damping must be >= 0"):
         load_drivetrain(path)
+
+
+def test_model_based_controllers_refuse_a_transducer_away_from_the_tool():
+    from jointsim.errors import DesignError
+    from jointsim.scenario import build_bench
+
+    for name in ("ff", "ff_current", "lqg"):
+        with pytest.raises(DesignError, match="three_mass.xml: controller"):
+            build_bench(load_scenario(THREE, [f'controller.name="{name}"']))
+    build_bench(load_scenario(THREE, ['controller.name="pid"']))

@@ -165,3 +165,27 @@ def test_unstable_physics_is_divergence_and_writes_no_mujoco_log(tmp_path, monke
     assert result.trace.status == "diverged" and "MuJoCo" in result.trace.message
     assert list(tmp_path.iterdir()) == []
     assert mujoco.get_mju_user_warning() is None
+
+
+def test_saturated_limit_cycle_is_divergence():
+    """An over-tuned PID swings between the voltage limits; with the torque-error bound out of
+    the way, the saturation watch must stop it."""
+    result = run_scenario(load_scenario(overrides=[
+        "controller.name=\"pid\"", "controller.pid.kp_V_per_rad=1000.0",
+        "run.divergence_error_Nm=1e6"]))
+    assert result.trace.status == "diverged" and "limit cycle" in result.trace.message
+    command = result.trace.control["voltage_command_V"]
+    last = np.abs(command[-400:]) >= 300.0
+    assert last.mean() >= 0.75
+
+
+def test_r1_window_ends_with_the_profile(open_loop):
+    from jointsim.metrics import r1_window
+
+    trace, profile = open_loop.trace, open_loop.bench.profile
+    window = r1_window(trace, profile)
+    t = trace.fine["time_s"]
+    assert t[-1] > profile.duration_s  # the last step ends just after the profile
+    assert not window[t > profile.duration_s].any()
+    assert window[(t > profile.segment("second stage").start_s)
+                  & (t < profile.segment("second stage").end_s)].all()

@@ -136,9 +136,10 @@ def rot_z(angle: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
-    """The default run written as `jointsim run` writes it (run.rrd after the run)."""
+    """The default scenario with the PID controller (so that R1 is violated and its events
+    exist), written as `jointsim run` writes it (run.rrd after the run)."""
     out = tmp_path_factory.mktemp("default") / "default_run"
-    result = run_scenario(load_scenario())
+    result = run_scenario(load_scenario(overrides=['controller.name="pid"']))
     paths = write_run(result, out)
     assert out / recording.RRD_NAME in paths
     return result, out, read_csv(out / "trace.csv"), read_store(out / recording.RRD_NAME)
@@ -257,7 +258,9 @@ def test_event_markers_on_the_torque_plot(default_run):
     tm, values = scalars(store, "/torque/events")
     np.testing.assert_array_equal(tm, ns(t))
     fine = result.trace.fine
-    np.testing.assert_allclose(values, np.interp(t, fine["time_s"], fine["spring_torque_Nm"]))
+    # a marker's height: T_m interpolated at the event (times round-trip through whole ns)
+    np.testing.assert_allclose(values, np.interp(t, fine["time_s"], fine["spring_torque_Nm"]),
+                               rtol=0, atol=1e-5)
 
 
 def test_r1_violation_of_the_default_run_names_its_peak(default_run):

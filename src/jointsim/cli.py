@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from . import check, evaluation, viewer
 from .errors import JointsimError
 from .metrics import R1_FRACTION, R2_LIMIT_DEG
 from .runs import RunResult, default_out_dir, run_scenario, write_run
-from .scenario import load_scenario, with_choices
+from .scenario import load_scenario, shortcut_overrides
 
 
 def _add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--controller", default=None, help="controller name")
     run.add_argument("--out", type=Path, default=None,
                      help="output folder (default runs/<scenario>-<timestamp>/)")
+    viewer.add_run_arguments(run)
     run.set_defaults(handler=cmd_run)
+    viewer.add_command(commands)
+    evaluation.add_command(commands)
+    check.add_command(commands)
     return parser
 
 
@@ -70,14 +76,20 @@ def summary(result: RunResult) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario, args.overrides)
-    scenario = with_choices(scenario, joint=args.joint, controller=args.controller,
-                            seed=args.seed)
-    result = run_scenario(scenario)
+    shortcuts = shortcut_overrides(joint=args.joint, controller=args.controller, seed=args.seed)
+    scenario = load_scenario(args.scenario, shortcuts + args.overrides)
     out = args.out or default_out_dir(scenario)
-    paths = write_run(result, out)
-    print(summary(result))
-    print(f"  wrote {', '.join(str(p) for p in paths)}")
+    live = viewer.live_session(args, scenario.name, out)  # None unless streaming live
+    with live or contextlib.nullcontext():
+        stream = live.stream(scenario.joint.final_target_Nm) if live else None
+        result = run_scenario(scenario, stream=stream)
+        paths = write_run(result, out, rrd=not args.no_rrd and live is None)
+        if live:
+            paths += live.finish(result.trace)
+        print(summary(result))
+        print(f"  wrote {', '.join(str(p) for p in paths)}")
+        if live:
+            live.wait_while_serving()
     return 0 if result.metrics["status"] == "completed" else 1
 
 

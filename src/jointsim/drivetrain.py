@@ -50,7 +50,8 @@ class DrivetrainParameters:
     train. neglected_mode_Hz is the lowest tool-held natural frequency the two-mass model leaves
     out (inf if none): a controller whose bandwidth comes near it must not trust the reduction,
     however small reduction_error is (the torque it measures and the speed it feeds back carry
-    that mode)."""
+    that mode). transducer_at_tool is false when the `spring_torque` sensor measures another
+    tendon than `spring` (a transducer flange away from the tool)."""
 
     spring_stiffness_Nm_per_rad: float
     rotor_inertia_kgm2: float
@@ -63,6 +64,7 @@ class DrivetrainParameters:
     reduction: str = "exact"
     reduction_error: float = 0.0
     neglected_mode_Hz: float = math.inf
+    transducer_at_tool: bool = True
 
     def scaled(self, **factors: float) -> DrivetrainParameters:
         """A copy with named parameters multiplied by factors (for model-error studies)."""
@@ -419,4 +421,5 @@ def read_parameters(train: Drivetrain) -> DrivetrainParameters:
         reduction=reduction,
         reduction_error=error,
         neglected_mode_Hz=neglected,
+        transducer_at_tool=train.transducer_tendon == train.spring_tendon,
     )

@@ -15,3 +15,7 @@ class ModelError(JointsimError):
 
 class ProfileError(JointsimError):
     """A tool speed profile cannot be built for the chosen joint (a plateau would be negative)."""
+
+
+class DesignError(JointsimError):
+    """A controller structure cannot be designed for the given drivetrain."""

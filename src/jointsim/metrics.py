@@ -32,7 +32,8 @@ def r1_window(trace: Trace, profile: SpeedProfile) -> np.ndarray:
     """Physics steps after snug while the tool turns (standstill segments excluded)."""
     t = trace.fine["time_s"]
     snug = profile.segment("snug slowdown").end_s
-    return (t >= snug) & ~_window(t, profile, STANDSTILL_SEGMENTS)
+    turning = (t >= snug) & (t <= profile.duration_s)
+    return turning & ~_window(t, profile, STANDSTILL_SEGMENTS)
 
 
 def compute_metrics(trace: Trace, profile: SpeedProfile, final_target_Nm: float,

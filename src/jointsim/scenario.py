@@ -21,7 +21,7 @@ import numpy as np
 
 from .controllers import CONTROLLERS, DesignContext, build_controller
 from .drivetrain import load_drivetrain
-from .errors import ScenarioError
+from .errors import DesignError, ScenarioError
 from .params import from_mapping, to_mapping
 from .screw import JointSettings, build_joint
 from .sensors import SensorModel, SensorSettings
@@ -112,17 +112,7 @@ def parse_scenario(raw: Mapping[str, Any], source: Path, base_dir: Path) -> Scen
         raise ScenarioError(f"{where} [model]: 'drivetrain' must be a path string")
     sections = {name: from_mapping(cls, _section(raw, name, where), f"{where} [{name}]")
                 for name, cls in SECTIONS.items()}
-    controller = dict(_section(raw, "controller", where))
-    name = controller.pop("name", "pid")
-    if name not in CONTROLLERS:
-        raise ScenarioError(f"{where} [controller]: 'name' = {name!r} is not allowed; it must be "
-                            f"one of {', '.join(CONTROLLERS)}")
-    params_raw = controller.pop(name, {})
-    others = sorted(controller)
-    if others:
-        raise ScenarioError(f"{where} [controller]: unknown key '{others[0]}' (parameters of the "
-                            f"chosen controller go in [controller.{name}])")
-    params = from_mapping(CONTROLLERS[name][0], params_raw, f"{where} [controller.{name}]")
+    name, params = _controller_section(_section(raw, "controller", where), where)
     _check_consistency(sections, where)
     return Scenario(
         source=where,
@@ -132,6 +122,37 @@ def parse_scenario(raw: Mapping[str, Any], source: Path, base_dir: Path) -> Scen
         controller_params=params,
         **sections,
     )
+
+
+def _controller_section(section: Mapping[str, Any], where: str) -> tuple[str, Any]:
+    """The chosen controller and its parameters. A scenario may carry parameter sections for
+    several controllers ([controller.pid], [controller.lqg]); each is validated, `name` picks."""
+    section = dict(section)
+    name = section.pop("name", "pid")
+    if name not in CONTROLLERS:
+        raise ScenarioError(f"{where} [controller]: 'name' = {name!r} is not allowed; it must be "
+                            f"one of {', '.join(CONTROLLERS)}")
+    chosen = None
+    for key, values in section.items():
+        if key not in CONTROLLERS or not isinstance(values, Mapping):
+            raise ScenarioError(f"{where} [controller]: unknown key '{key}' (controller "
+                                f"parameters go in [controller.<name>], name one of "
+                                f"{', '.join(CONTROLLERS)})")
+        params = from_mapping(CONTROLLERS[key][0], values, f"{where} [controller.{key}]")
+        if key == name:
+            chosen = params
+    if chosen is None:
+        chosen = from_mapping(CONTROLLERS[name][0], {}, f"{where} [controller.{name}]")
+    return name, chosen
+
+
+def shortcut_overrides(joint: str | None = None, controller: str | None = None,
+                       seed: int | None = None) -> list[str]:
+    """The CLI's --joint, --controller and --seed as --set overrides (given before the user's
+    own --set, so that `--controller lqg --set controller.lqg.x=...` works)."""
+    values = {"joint.name": joint, "controller.name": controller, "run.seed": seed}
+    return [f"{key}={value!r}".replace("'", '"') for key, value in values.items()
+            if value is not None]
 
 
 def _check_consistency(sections: Mapping[str, Any], where: str) -> None:
@@ -223,7 +244,11 @@ def build_bench(scenario: Scenario) -> Bench:
     context = DesignContext(plant=train.parameters(), law=law,
                             screw_inertia_kgm2=scenario.joint.screw_inertia_kgm2,
                             period_s=1.0 / run.control_rate_Hz, delay_samples=run.delay_samples)
-    controller = build_controller(scenario.controller, scenario.controller_params, context)
+    try:
+        controller = build_controller(scenario.controller, scenario.controller_params, context)
+    except DesignError as exc:
+        raise DesignError(f"{scenario.drivetrain}: controller '{scenario.controller}': {exc}"
+                          ) from None
     rng = np.random.default_rng(run.seed)
     return Bench(drivetrain=train, law=law, screw_inertia_kgm2=scenario.joint.screw_inertia_kgm2,
                  profile=profile, controller=controller,

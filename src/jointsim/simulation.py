@@ -8,6 +8,7 @@ A run that diverges, fails or is interrupted returns the trace it has so far, ma
 
 from __future__ import annotations
 
+import collections
 import copy
 import math
 import time
@@ -42,6 +43,10 @@ class RunSettings:
     preload: bool = param(True, doc="start at rest with the spring already giving T(0)")
     divergence_error_Nm: float = param(100.0, unit="Nm", lo=0.0, lo_open=True,
                                        doc="stop the run as diverged beyond this torque error")
+    limit_cycle_window_s: float = param(0.02, unit="s", lo=0.0, hi=10.0,
+                                        doc="stop the run as diverged when the voltage command "
+                                            "stays saturated this long (a saturated limit "
+                                            "cycle); 0 = never")
 
     def substeps(self) -> int:
         """Physics steps per control period; the period must be a whole number of steps."""
@@ -147,6 +152,8 @@ def simulate(bench: Bench, listener: Listener | None = None,
     status, message = "completed", ""
     motor, current_adr = train.motor_actuator, train.current_act
     sensor_adr = train.sensor_adr
+    saturation = _SaturationWatch(plant.voltage_limit_V,
+                                  round(run.limit_cycle_window_s * run.control_rate_Hz))
     wall_start = time.perf_counter()
     with callbacks.installed(
         act_dyn=callbacks.circuit_dynamics(motor, circuit),
@@ -173,6 +180,8 @@ def simulate(bench: Bench, listener: Listener | None = None,
                 status, message = _check_health(d, spring_coef @ d.qpos * k_s
                                                 - ideal_at_samples[sample + 1],
                                                 run.divergence_error_Nm, warnings)
+                if status == "completed":
+                    status, message = saturation.check(command, d.time)
                 if status != "completed":
                     break
                 if listener is not None and (sample + 1) % chunk_samples == 0:
@@ -216,6 +225,33 @@ def _measure(bench: Bench, model: mujoco.MjModel, d: mujoco.MjData):
     adr, data = bench.drivetrain.sensor_adr, d.sensordata
     return bench.sensors.measure(d.time, data[adr["current"]], data[adr["motor_angle"]],
                                  data[adr["motor_speed"]], data[adr["spring_torque"]])
+
+
+class _SaturationWatch:
+    """Flags a saturated limit cycle: the voltage command at or beyond the limit in at least
+    SATURATED_SHARE of the last `window` control samples (a limit cycle swings from one limit to
+    the other, so it is saturated most, not all, of the time)."""
+
+    SATURATED_SHARE = 0.75
+
+    def __init__(self, limit_V: float, window: int):
+        self.limit_V, self.window = limit_V, window
+        self.history = collections.deque(maxlen=max(window, 1))
+        self.count = 0
+
+    def check(self, command_V: float, time_s: float) -> tuple[str, str]:
+        if not self.window:
+            return "completed", ""
+        if len(self.history) == self.window:
+            self.count -= self.history[0]
+        saturated = abs(command_V) >= self.limit_V
+        self.history.append(saturated)
+        self.count += saturated
+        if len(self.history) == self.window and self.count >= self.SATURATED_SHARE * self.window:
+            return "diverged", (f"saturated limit cycle: the voltage command was at the "
+                                f"{self.limit_V:g} V limit in {self.count} of the last "
+                                f"{self.window} samples up to t = {time_s:.6f} s")
+        return "completed", ""
 
 
 def _check_health(d: mujoco.MjData, torque_error_Nm: float, bound_Nm: float,
