@@ -20,12 +20,9 @@ from .base import Controller, DesignContext
 from .design import (
     JointSidePlant,
     PIDLoop,
-    SmoothedLaw,
     clamp,
-    reference,
-    reference_motor_angle_now,
 )
-from .observer import ToolEstimator
+from .observer import EstimatedToolReference
 
 
 @dataclass(frozen=True)
@@ -56,10 +53,9 @@ class FFController(Controller):
         super().__init__(context)
         self.params = params
         self.plant = JointSidePlant.from_parameters(context.plant)
-        self.law = SmoothedLaw(context.law, params.kink_smoothing_rad)
-        self.tool = ToolEstimator(self.plant.spring_Nm_per_rad, params.tool_jerk_psd,
-                                  params.angle_noise_rad, params.torque_noise_Nm,
-                                  context.period_s, context.delay_samples)
+        self.reference = EstimatedToolReference(
+            context, self.plant, params.kink_smoothing_rad, params.tool_jerk_psd,
+            params.angle_noise_rad, params.torque_noise_Nm)
         self.pid = PIDLoop(params.kp_V_per_rad, params.ki_V_per_rad_s, params.kd_Vs_per_rad,
                            params.derivative_filter_hz, context.period_s)
         p = self.plant
@@ -69,32 +65,24 @@ class FFController(Controller):
         self.c3 = 1.0 / J
 
     def reset(self) -> None:
-        self.tool.reset()
+        self.reference.tool.reset()
         self.pid.reset()
 
     def state_vector(self) -> np.ndarray:
-        return np.concatenate([self.tool.state(), self.pid.state()])
+        return np.concatenate([self.reference.tool.state(), self.pid.state()])
 
     def set_state_vector(self, state: np.ndarray) -> None:
-        self.tool.set_state(state[:3])
+        self.reference.tool.set_state(state[:3])
         self.pid.set_state(*state[3:5])
 
     def update(self, measurement: Measurement) -> float:
-        m, ctx = measurement, self.context
-        k_s = self.plant.spring_Nm_per_rad
-        now, tool = self.tool.update(m.motor_angle_rad, m.spring_torque_Nm)
-        theta_r = reference_motor_angle_now(self.law, ctx, k_s, now, m.time_s)
-        acting_time = m.time_s + ctx.delay_samples * ctx.period_s
-        ref = reference(self.law, k_s, ctx.screw_inertia_kgm2, tool[0], tool[1], tool[2],
-                        ctx.scheduled_torque_Nm(acting_time))
+        m = measurement
+        now, theta_r, ref = self.reference.update(m)
         v_ff = (ref.accel_rad_s2 + self.c1 * ref.speed_rad_s
                 + self.c3 * m.spring_torque_Nm) / self.c2
         # The PID compares the reference and the motor at the same instant, the measurement's.
         unclamped = v_ff + self.pid.output(theta_r - m.motor_angle_rad)
         limit = self.plant.voltage_limit_V
         self.pid.integrate_unless_winding(unclamped, limit)
-        self.telemetry.update(
-            reference_motor_angle_rad=theta_r, reference_torque_Nm=(theta_r - now[0]) * k_s,
-            estimated_tool_angle_rad=now[0], estimated_tool_speed_rad_s=now[1],
-            estimated_tool_accel_rad_s2=now[2], feedforward_voltage_V=v_ff)
+        self.telemetry.update(self.reference.telemetry(now, theta_r), feedforward_voltage_V=v_ff)
         return clamp(unclamped, limit)

@@ -23,13 +23,10 @@ from .base import Controller, DesignContext
 from .design import (
     JointSidePlant,
     PIDLoop,
-    SmoothedLaw,
     clamp,
     feedforward_current,
-    reference,
-    reference_motor_angle_now,
 )
-from .observer import ToolEstimator
+from .observer import EstimatedToolReference
 
 
 @dataclass(frozen=True)
@@ -68,36 +65,30 @@ class FFCurrentController(Controller):
         super().__init__(context)
         self.params = params
         self.plant = JointSidePlant.from_parameters(context.plant)
-        self.law = SmoothedLaw(context.law, params.kink_smoothing_rad)
-        self.tool = ToolEstimator(self.plant.spring_Nm_per_rad, params.tool_jerk_psd,
-                                  params.angle_noise_rad, params.torque_noise_Nm,
-                                  context.period_s, context.delay_samples)
+        self.reference = EstimatedToolReference(
+            context, self.plant, params.kink_smoothing_rad, params.tool_jerk_psd,
+            params.angle_noise_rad, params.torque_noise_Nm)
         self.outer = PIDLoop(params.kp_A_per_rad, params.ki_A_per_rad_s, params.kd_As_per_rad,
                              params.derivative_filter_hz, context.period_s)
         kp, ki = current_pi_gains(self.plant, params.current_bandwidth_hz)
         self.inner = PIDLoop(kp, ki, 0.0, 1.0, context.period_s)
 
     def reset(self) -> None:
-        self.tool.reset()
+        self.reference.tool.reset()
         self.outer.reset()
         self.inner.reset()
 
     def state_vector(self) -> np.ndarray:
-        return np.concatenate([self.tool.state(), self.outer.state(), self.inner.state()])
+        return np.concatenate([self.reference.tool.state(), self.outer.state(), self.inner.state()])
 
     def set_state_vector(self, state: np.ndarray) -> None:
-        self.tool.set_state(state[:3])
+        self.reference.tool.set_state(state[:3])
         self.outer.set_state(*state[3:5])
         self.inner.set_state(*state[5:7])
 
     def update(self, measurement: Measurement) -> float:
-        m, ctx, plant = measurement, self.context, self.plant
-        k_s = plant.spring_Nm_per_rad
-        now, tool = self.tool.update(m.motor_angle_rad, m.spring_torque_Nm)
-        theta_r = reference_motor_angle_now(self.law, ctx, k_s, now, m.time_s)
-        acting_time = m.time_s + ctx.delay_samples * ctx.period_s
-        ref = reference(self.law, k_s, ctx.screw_inertia_kgm2, tool[0], tool[1], tool[2],
-                        ctx.scheduled_torque_Nm(acting_time))
+        m, plant = measurement, self.plant
+        now, theta_r, ref = self.reference.update(m)
         i_ff, di_ff = feedforward_current(plant, ref)
         angle_error = theta_r - m.motor_angle_rad
         i_cmd = i_ff + self.outer.output(angle_error)
@@ -109,8 +100,5 @@ class FFCurrentController(Controller):
             self.inner.integrate()
         if abs(unclamped) < limit or angle_error * unclamped < 0.0:
             self.outer.integrate()
-        self.telemetry.update(
-            reference_motor_angle_rad=theta_r, reference_torque_Nm=(theta_r - now[0]) * k_s,
-            estimated_tool_angle_rad=now[0], estimated_tool_speed_rad_s=now[1],
-            estimated_tool_accel_rad_s2=now[2], current_command_A=i_cmd)
+        self.telemetry.update(self.reference.telemetry(now, theta_r), current_command_A=i_cmd)
         return clamp(unclamped, limit)

@@ -28,7 +28,16 @@ import control
 import numpy as np
 import scipy.linalg
 
-from .design import JointSidePlant, zoh
+from ..sensors import Measurement
+from .base import DesignContext
+from .design import (
+    JointSidePlant,
+    ReferenceState,
+    SmoothedLaw,
+    reference,
+    reference_motor_angle_now,
+    zoh,
+)
 
 BENCH_STATES = ("current_A", "motor_angle_rad", "motor_speed_rad_s", "tool_angle_rad",
                 "tool_speed_rad_s", "tool_accel_rad_s2", "disturbance_Nm")
@@ -187,3 +196,33 @@ class ToolEstimator:
         now = self.filter.correct(np.array([measured])).copy()
         ahead = self.filter.predict(0.0)
         return now, (ahead.copy() if self.delay_samples else now)
+
+
+class EstimatedToolReference:
+    """The reference of ff and ff_current: the tool's motion from a ToolEstimator, turned into
+    the motor-angle reference at the measurement instant (theta_r, for the feedback) and into
+    the reference state where the command will act (one sample later with a delay)."""
+
+    def __init__(self, context: DesignContext, plant: JointSidePlant, kink_smoothing_rad: float,
+                 tool_jerk_psd: float, angle_noise_rad: float, torque_noise_Nm: float):
+        self.context, self.spring_Nm_per_rad = context, plant.spring_Nm_per_rad
+        self.law = SmoothedLaw(context.law, kink_smoothing_rad)
+        self.tool = ToolEstimator(plant.spring_Nm_per_rad, tool_jerk_psd, angle_noise_rad,
+                                  torque_noise_Nm, context.period_s, context.delay_samples)
+
+    def update(self, m: Measurement) -> tuple[np.ndarray, float, ReferenceState]:
+        """(tool estimate now [angle, speed, accel], theta_r now rad, reference where the
+        command acts)."""
+        ctx, k_s = self.context, self.spring_Nm_per_rad
+        now, acting = self.tool.update(m.motor_angle_rad, m.spring_torque_Nm)
+        theta_r = reference_motor_angle_now(self.law, ctx, k_s, now, m.time_s)
+        acting_time = m.time_s + ctx.delay_samples * ctx.period_s
+        ref = reference(self.law, k_s, ctx.screw_inertia_kgm2, acting[0], acting[1], acting[2],
+                        ctx.scheduled_torque_Nm(acting_time))
+        return now, theta_r, ref
+
+    def telemetry(self, now: np.ndarray, theta_r: float) -> dict[str, float]:
+        return dict(reference_motor_angle_rad=theta_r,
+                    reference_torque_Nm=(theta_r - now[0]) * self.spring_Nm_per_rad,
+                    estimated_tool_angle_rad=now[0], estimated_tool_speed_rad_s=now[1],
+                    estimated_tool_accel_rad_s2=now[2])
