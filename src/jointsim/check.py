@@ -204,6 +204,8 @@ def format_report(r: CheckReport) -> str:
         f"  spring path: tendon spring {p.spring_stiffness_Nm_per_rad:g} Nm/rad, rotor to tool "
         f"in series {r.path_stiffness_Nm_per_rad:.1f} Nm/rad",
         f"  two-mass model for the controllers: {reduction}",
+        "  torque transducer: in the spring at the tool" if p.transducer_at_tool else
+        "  torque transducer: away from the tool; ff, ff_current and lqg refuse this drivetrain",
         "  resonances with the tool held",
         "    current-driven, undamped: " + ", ".join(f"{f:.1f} Hz"
                                                     for f in r.mechanical_modes_Hz),
