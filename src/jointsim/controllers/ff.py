@@ -22,11 +22,11 @@ from .design import (
     PIDLoop,
     clamp,
 )
-from .observer import EstimatedToolReference
+from .observer import EstimatedToolReference, ToolReferenceParams
 
 
 @dataclass(frozen=True)
-class FFParams:
+class FFParams(ToolReferenceParams):
     """The `[controller.ff]` section: PID gains on the motor-angle error, tool estimator.
     Gains from `scripts/tune_controllers.py` (the same method as `pid`)."""
 
@@ -34,28 +34,16 @@ class FFParams:
     ki_V_per_rad_s: float = param(1.0e4, unit="V/(rad s)", lo=0.0, hi=1e12)
     kd_Vs_per_rad: float = param(0.3, unit="V s/rad", lo=0.0, hi=1e6)
     derivative_filter_hz: float = param(1000.0, unit="Hz", lo=0.0, hi=1e6, lo_open=True)
-    tool_jerk_psd: float = param(1e9, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
-                                 doc="tool estimator: spectral density of the tool's jerk")
-    angle_noise_rad: float = param(1e-5, unit="rad", lo=0.0, lo_open=True, hi=1.0,
-                                   doc="tool estimator: assumed motor angle noise (std)")
-    torque_noise_Nm: float = param(0.05, unit="Nm", lo=0.0, lo_open=True, hi=100.0,
-                                   doc="tool estimator: assumed torque sensor noise (std)")
-    kink_smoothing_rad: float = param(1e-2, unit="rad", lo=0.0, hi=1.0,
-                                      doc="half width of the smoothed snug kink in the reference")
 
 
 class FFController(Controller):
-    telemetry_keys = ("reference_motor_angle_rad", "reference_torque_Nm",
-                      "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
-                      "estimated_tool_accel_rad_s2", "feedforward_voltage_V")
+    telemetry_keys = EstimatedToolReference.TELEMETRY_KEYS + ("feedforward_voltage_V",)
 
     def __init__(self, context: DesignContext, params: FFParams):
         super().__init__(context)
         self.params = params
         self.plant = JointSidePlant.from_parameters(context.plant)
-        self.reference = EstimatedToolReference(
-            context, self.plant, params.kink_smoothing_rad, params.tool_jerk_psd,
-            params.angle_noise_rad, params.torque_noise_Nm)
+        self.reference = EstimatedToolReference(context, self.plant, params)
         self.pid = PIDLoop(params.kp_V_per_rad, params.ki_V_per_rad_s, params.kd_Vs_per_rad,
                            params.derivative_filter_hz, context.period_s)
         p = self.plant

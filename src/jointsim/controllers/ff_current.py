@@ -26,11 +26,11 @@ from .design import (
     clamp,
     feedforward_current,
 )
-from .observer import EstimatedToolReference
+from .observer import EstimatedToolReference, ToolReferenceParams
 
 
 @dataclass(frozen=True)
-class FFCurrentParams:
+class FFCurrentParams(ToolReferenceParams):
     """The `[controller.ff_current]` section: current loop bandwidth, outer PID, estimator.
     Bandwidth and gains from `scripts/tune_controllers.py` (the same method as `pid`)."""
 
@@ -40,14 +40,6 @@ class FFCurrentParams:
     ki_A_per_rad_s: float = param(3.0e4, unit="A/(rad s)", lo=0.0, hi=1e12)
     kd_As_per_rad: float = param(3.0, unit="A s/rad", lo=0.0, hi=1e6)
     derivative_filter_hz: float = param(2000.0, unit="Hz", lo=0.0, hi=1e6, lo_open=True)
-    tool_jerk_psd: float = param(1e9, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
-                                 doc="tool estimator: spectral density of the tool's jerk")
-    angle_noise_rad: float = param(1e-5, unit="rad", lo=0.0, lo_open=True, hi=1.0,
-                                   doc="tool estimator: assumed motor angle noise (std)")
-    torque_noise_Nm: float = param(0.05, unit="Nm", lo=0.0, lo_open=True, hi=100.0,
-                                   doc="tool estimator: assumed torque sensor noise (std)")
-    kink_smoothing_rad: float = param(1e-2, unit="rad", lo=0.0, hi=1.0,
-                                      doc="half width of the smoothed snug kink in the reference")
 
 
 def current_pi_gains(plant: JointSidePlant, bandwidth_hz: float) -> tuple[float, float]:
@@ -57,17 +49,13 @@ def current_pi_gains(plant: JointSidePlant, bandwidth_hz: float) -> tuple[float,
 
 
 class FFCurrentController(Controller):
-    telemetry_keys = ("reference_motor_angle_rad", "reference_torque_Nm",
-                      "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
-                      "estimated_tool_accel_rad_s2", "current_command_A")
+    telemetry_keys = EstimatedToolReference.TELEMETRY_KEYS + ("current_command_A",)
 
     def __init__(self, context: DesignContext, params: FFCurrentParams):
         super().__init__(context)
         self.params = params
         self.plant = JointSidePlant.from_parameters(context.plant)
-        self.reference = EstimatedToolReference(
-            context, self.plant, params.kink_smoothing_rad, params.tool_jerk_psd,
-            params.angle_noise_rad, params.torque_noise_Nm)
+        self.reference = EstimatedToolReference(context, self.plant, params)
         self.outer = PIDLoop(params.kp_A_per_rad, params.ki_A_per_rad_s, params.kd_As_per_rad,
                              params.derivative_filter_hz, context.period_s)
         kp, ki = current_pi_gains(self.plant, params.current_bandwidth_hz)

@@ -28,6 +28,7 @@ import control
 import numpy as np
 import scipy.linalg
 
+from ..params import param
 from ..sensors import Measurement
 from .base import DesignContext
 from .design import (
@@ -198,17 +199,36 @@ class ToolEstimator:
         return now, (ahead.copy() if self.delay_samples else now)
 
 
+@dataclass(frozen=True)
+class ToolReferenceParams:
+    """The tool estimator's and the reference's parameters of ff and ff_current."""
+
+    tool_jerk_psd: float = param(1e9, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
+                                 doc="tool estimator: spectral density of the tool's jerk")
+    angle_noise_rad: float = param(1e-5, unit="rad", lo=0.0, lo_open=True, hi=1.0,
+                                   doc="tool estimator: assumed motor angle noise (std)")
+    torque_noise_Nm: float = param(0.05, unit="Nm", lo=0.0, lo_open=True, hi=100.0,
+                                   doc="tool estimator: assumed torque sensor noise (std)")
+    kink_smoothing_rad: float = param(1e-2, unit="rad", lo=0.0, hi=1.0,
+                                      doc="half width of the smoothed snug kink in the reference")
+
+
 class EstimatedToolReference:
     """The reference of ff and ff_current: the tool's motion from a ToolEstimator, turned into
     the motor-angle reference at the measurement instant (theta_r, for the feedback) and into
     the reference state where the command will act (one sample later with a delay)."""
 
-    def __init__(self, context: DesignContext, plant: JointSidePlant, kink_smoothing_rad: float,
-                 tool_jerk_psd: float, angle_noise_rad: float, torque_noise_Nm: float):
+    TELEMETRY_KEYS = ("reference_motor_angle_rad", "reference_torque_Nm",
+                      "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
+                      "estimated_tool_accel_rad_s2")
+
+    def __init__(self, context: DesignContext, plant: JointSidePlant,
+                 params: ToolReferenceParams):
         self.context, self.spring_Nm_per_rad = context, plant.spring_Nm_per_rad
-        self.law = SmoothedLaw(context.law, kink_smoothing_rad)
-        self.tool = ToolEstimator(plant.spring_Nm_per_rad, tool_jerk_psd, angle_noise_rad,
-                                  torque_noise_Nm, context.period_s, context.delay_samples)
+        self.law = SmoothedLaw(context.law, params.kink_smoothing_rad)
+        self.tool = ToolEstimator(plant.spring_Nm_per_rad, params.tool_jerk_psd,
+                                  params.angle_noise_rad, params.torque_noise_Nm,
+                                  context.period_s, context.delay_samples)
 
     def update(self, m: Measurement) -> tuple[np.ndarray, float, ReferenceState]:
         """(tool estimate now [angle, speed, accel], theta_r now rad, reference where the
