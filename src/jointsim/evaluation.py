@@ -32,7 +32,8 @@ import numpy as np
 
 from .controllers import CONTROLLERS, build_controller
 from .errors import ScenarioError
-from .metrics import R1_FRACTION, R2_LIMIT_DEG, compute_metrics
+from .metrics import R1_FRACTION, R2_LIMIT_DEG
+from .runs import json_safe, run_bench
 from .scenario import (
     Scenario,
     build_bench,
@@ -129,19 +130,8 @@ def run_case(base: Scenario, case: Case) -> dict[str, Any]:
     if case.condition == "model_error":
         redesign(bench, scenario.controller, scenario.controller_params,
                   corner_factors(case.case))
-    trace = simulate(bench)
-    plant = bench.drivetrain.parameters()
-    metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,
-                              plant.spring_stiffness_Nm_per_rad, plant.voltage_limit_V)
+    metrics = run_bench(scenario, bench).metrics
     return {**asdict(case), **metrics, "key": case.key}
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def _from_json(value: Any) -> Any:
@@ -173,7 +163,7 @@ class RowStore:
 
     def append(self, row: dict[str, Any]) -> None:
         with open(self.path, "a") as fh:
-            fh.write(json.dumps({k: _json_safe(v) for k, v in row.items()}) + "\n")
+            fh.write(json.dumps({k: json_safe(v) for k, v in row.items()}) + "\n")
             fh.flush()
 
 
@@ -232,10 +222,10 @@ def write_results(rows: Sequence[dict[str, Any]], summary: Sequence[dict[str, An
         writer.writerow(keys)
         for row in rows:
             writer.writerow([_csv_value(row[k]) for k in keys])
-    clean = [{k: _json_safe(row[k]) for k in keys} for row in rows]
+    clean = [{k: json_safe(row[k]) for k in keys} for row in rows]
     document = {"rows": clean,
-                "worst": [{k: _json_safe(v) for k, v in s.items()} for s in summary],
-                "torque_step": [{k: _json_safe(v) for k, v in s.items()} for s in steps]}
+                "worst": [{k: json_safe(v) for k, v in s.items()} for s in summary],
+                "torque_step": [{k: json_safe(v) for k, v in s.items()} for s in steps]}
     json_path.write_text(json.dumps(document, indent=2) + "\n")
     return [csv_path, json_path]
 

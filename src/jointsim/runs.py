@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .metrics import compute_metrics
 from .scenario import Scenario, build_bench, resolved_toml
 from .simulation import Bench, Listener, simulate
@@ -36,6 +38,13 @@ def run_scenario(scenario: Scenario, stream: Callable[[Bench], Listener] | None 
     (live viewing)."""
     bench = build_bench(scenario)
     listener = stream(bench) if stream is not None else None
+    return run_bench(scenario, bench, listener, chunk_samples)
+
+
+def run_bench(scenario: Scenario, bench: Bench, listener: Listener | None = None,
+              chunk_samples: int = 1000) -> RunResult:
+    """Simulate an already built (possibly modified) bench of `scenario` and compute the
+    metrics."""
     trace = simulate(bench, listener=listener, chunk_samples=chunk_samples)
     plant = bench.drivetrain.parameters()
     metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,
@@ -54,14 +63,17 @@ def default_out_dir(scenario: Scenario, root: Path = Path("runs")) -> Path:
     return candidate
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
+    """A value JSON can hold: non-finite floats become null, numpy scalars Python ones."""
+    if isinstance(value, np.generic):
+        value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
 
 
 def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
-    safe = {k: _json_safe(v) for k, v in metrics.items()}
+    safe = {k: json_safe(v) for k, v in metrics.items()}
     path.write_text(json.dumps(safe, indent=2) + "\n")
 
 
