@@ -4,7 +4,8 @@
 
 Prints one row per drivetrain: run status, max |T_m - T_ideal| after snug (the R1 quantity),
 peak voltage, share of saturated samples, peak current, and the two-mass reduction error the
-controller was designed with. Drivetrains: models/test_joint.xml and models/drivetrains/*/*.xml.
+controller was designed with; a drivetrain the controller refuses to be designed for is a row
+"refused" with the reason. Drivetrains: models/test_joint.xml and models/drivetrains/*/*.xml.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from jointsim.errors import JointsimError
+from jointsim.errors import DesignError, JointsimError
 from jointsim.metrics import R1_FRACTION
 from jointsim.runs import run_scenario
 from jointsim.scenario import MODELS_DIR, load_scenario, with_choices
@@ -29,7 +30,11 @@ def compare(controller: str, overrides: list[str]) -> list[str]:
     rows = [f"controller {controller}; max err = max |T_m - T_ideal| after snug (Nm)", header]
     for path in shipped_drivetrains():
         scenario = with_choices(load_scenario(path, overrides), controller=controller)
-        result = run_scenario(scenario)
+        try:
+            result = run_scenario(scenario)
+        except DesignError as exc:  # the structure does not apply to this geometry: a result
+            rows.append(f"{path.stem:<14s} {'refused':<10s} {str(exc).split(': ', 2)[-1]}")
+            continue
         m = result.metrics
         plant = result.bench.drivetrain.parameters()
         r1 = "pass" if m["R1_pass"] else "FAIL"
