@@ -72,3 +72,15 @@ def test_controller_shortcut_keeps_its_own_set_values(tmp_path):
     overrides = shortcut_overrides(controller="pid") + ["controller.pid.kp_V_per_rad=50.0"]
     scenario = load_scenario(overrides=overrides)
     assert scenario.controller == "pid" and scenario.controller_params.kp_V_per_rad == 50.0
+
+
+def test_a_diverging_run_still_writes_its_files_and_exits_1(tmp_path):
+    out = tmp_path / "diverged"
+    proc = jointsim("run", "--controller", "pid", "--set", "controller.pid.kp_V_per_rad=5000.0",
+                    "--no-rrd", "--out", str(out), cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr
+    assert "RUN DIVERGED" in proc.stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "diverged" and metrics["R1_pass"] is False
+    table = read_csv(out / "trace.csv")
+    assert 0.0 < table["time_s"][-1] < 0.5  # the partial trace, up to where it was stopped
