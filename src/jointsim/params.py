@@ -103,10 +103,3 @@ def to_mapping(obj: Any) -> dict[str, Any]:
     """The dataclass as a plain dict, dropping None (TOML has no null)."""
     return {k: v for k, v in dataclasses.asdict(obj).items() if v is not None}
 
-
-def describe(cls: type) -> list[tuple[str, Any, str, str]]:
-    """(name, default, allowed range, doc) for every field: used to document scenario keys."""
-    rows = []
-    for f in dataclasses.fields(cls):
-        rows.append((f.name, f.default, _range_text(f.metadata), f.metadata.get("doc", "")))
-    return rows

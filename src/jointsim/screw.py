@@ -16,8 +16,7 @@ from numpy.typing import ArrayLike
 
 from .errors import ScenarioError
 from .params import param
-
-DEG = math.pi / 180.0
+from .units import deg_to_rad
 
 
 class JointLaw(Protocol):
@@ -89,9 +88,9 @@ def named_rate_Nm_per_rad(settings: JointSettings, prevailing_Nm: float) -> floa
     """Joint rate k of the named joints of SPEC section 2 (ISO 5393 hard/soft, study bound)."""
     final = settings.final_target_Nm
     rates = {
-        "hard": (final - prevailing_Nm) / (30.0 * DEG),
-        "soft": (final - prevailing_Nm) / (720.0 * DEG),
-        "stiffest": final / (10.0 * DEG),
+        "hard": (final - prevailing_Nm) / deg_to_rad(30.0),
+        "soft": (final - prevailing_Nm) / deg_to_rad(720.0),
+        "stiffest": final / deg_to_rad(10.0),
     }
     if settings.name == "custom":
         if settings.rate_Nm_per_rad is None:
