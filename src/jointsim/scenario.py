@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -181,17 +181,13 @@ def load_scenario(path: str | Path | None = None, overrides: Sequence[str] = ())
 
 def with_choices(scenario: Scenario, joint: str | None = None, controller: str | None = None,
                  seed: int | None = None) -> Scenario:
-    """Apply the CLI's --joint, --controller and --seed shortcuts."""
+    """Apply the --joint, --controller and --seed shortcuts to a parsed scenario; a new joint
+    drops a custom joint rate."""
     raw = scenario_mapping(scenario)
     if joint is not None:
-        raw["joint"]["name"] = joint
         raw["joint"].pop("rate_Nm_per_rad", None)
-    if controller is not None and controller != scenario.controller:
-        raw["controller"] = {"name": controller}
-    if seed is not None:
-        raw["run"]["seed"] = seed
-    parsed = parse_scenario(raw, Path(scenario.source), scenario.drivetrain.parent)
-    return replace(parsed, name=scenario.name)
+    raw = apply_overrides(raw, shortcut_overrides(joint, controller, seed))
+    return parse_scenario(raw, Path(scenario.source), scenario.drivetrain.parent)
 
 
 def scenario_mapping(scenario: Scenario) -> dict[str, Any]:
