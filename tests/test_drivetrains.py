@@ -206,9 +206,10 @@ def chain_rhs(profile, masses, dampings, springs, spring_dampings, k_m, gear, r,
 
 
 @pytest.mark.parametrize("path", [GEAR, THREE], ids=lambda p: p.stem)
-def test_multi_mass_bench_matches_solve_ivp(path):
-    result = run_scenario(load_scenario(path, OPEN_LOOP))
-    trace, profile = result.trace, result.bench.profile
+def test_multi_mass_bench_matches_solve_ivp_on_both_engines(path):
+    results = {engine: run_scenario(load_scenario(path, OPEN_LOOP + [f'run.engine="{engine}"']))
+               for engine in ("mujoco", "exact")}
+    trace, profile = results["mujoco"].trace, results["mujoco"].bench.profile
     assert trace.status == "completed", trace.message
     if path == GEAR:
         args = (np.array([GEAR_J_ROTOR, GEAR_J_OUT]), np.array([GEAR_B_ROTOR, 0.0]),
@@ -231,11 +232,15 @@ def test_multi_mass_bench_matches_solve_ivp(path):
         x = sol.y[:, -1]
     tool = profile.sample(t)[0]
     spring = K_S * (reference[:, 2] - tool)
-    assert np.abs(trace.fine["current_A"] - reference[:, 0]).max() < 1e-5 * np.abs(
-        reference[:, 0]).max()
-    assert np.abs(trace.fine["motor_angle_rad"] - reference[:, 1]).max() < 1e-7
-    assert np.abs(trace.fine["spring_torque_Nm"] - spring).max() < 1e-4 * np.abs(spring).max()
     assert np.abs(spring).max() > 20.0 and np.abs(reference[:, 0]).max() > 20.0
+    # MuJoCo's RK4 to its order; the exact engine to the reference's own tolerance
+    for engine, tolerance in (("mujoco", 1.0), ("exact", 1e-3)):
+        fine = results[engine].trace.fine
+        assert np.abs(fine["current_A"] - reference[:, 0]).max() < 1e-5 * tolerance * np.abs(
+            reference[:, 0]).max()
+        assert np.abs(fine["motor_angle_rad"] - reference[:, 1]).max() < 1e-7 * tolerance
+        assert np.abs(fine["spring_torque_Nm"] - spring).max() < 1e-4 * tolerance * np.abs(
+            spring).max()
 
 
 # --- broken files -----------------------------------------------------------------------------
@@ -300,21 +305,40 @@ SHORT = ["joint.rundown_turns=1.0", "tool.ramp_up_s=0.05", "tool.pause_s=0.01",
          "tool.final_hold_s=0.01", "run.divergence_error_Nm=1e4"]
 
 
+CONTROLLER = {"three_mass": "pid", "gear_stage": "ff_current"}
+"""The default scenario's lqg, except: three_mass refuses the model-based controllers (its
+transducer is away from the tool); on gear_stage lqg falls into a saturated limit cycle with the
+2.9 kHz gear mode its two-mass design leaves out (the voltage at the limit 40 % of the time),
+a chaotic motion in which two correct integrators part ways within milliseconds."""
+
+
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
-def test_every_shipped_drivetrain_passes_check_and_runs(path: Path, capsys):
+def test_every_shipped_drivetrain_passes_check_and_runs_on_both_engines(path: Path, capsys):
     assert cli.main(["check", str(path)]) == 0
-    assert "naming contract and parameters ok" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "naming contract and parameters ok" in out
+    assert 'exact engine (run.engine = "exact"): yes, linear' in out
     assert (path.parent / "README.md").is_file() or path == DEFAULT
-    # the default scenario's lqg where its two-mass design applies, pid where it is refused
-    two_mass = load_drivetrain(path).parameters().transducer_at_tool
-    result = run_scenario(load_scenario(path, SHORT + ([] if two_mass else
-                                                       ['controller.name="pid"'])))
+    settings = SHORT + [f'controller.name="{CONTROLLER.get(path.stem, "lqg")}"']
+    result = run_scenario(load_scenario(path, settings))
     trace, profile = result.trace, result.bench.profile
     assert trace.status == "completed", trace.message
     assert trace.fine["time_s"][-1] == pytest.approx(profile.duration_s, abs=1e-4)
     assert np.all(np.isfinite(trace.fine["spring_torque_Nm"]))
     # the bench tightened the joint: the spring carried most of the final torque
     assert np.abs(trace.fine["spring_torque_Nm"]).max() > 40.0
+    # the exact engine: the same run (same noise draws), the same trace, the same verdict
+    exact = run_scenario(load_scenario(path, settings + ['run.engine="exact"']))
+    assert exact.trace.status == "completed", exact.trace.message
+    for table in ("fine", "control"):
+        mine, reference = getattr(exact.trace, table), getattr(trace, table)
+        assert mine.keys() == reference.keys()
+        assert all(mine[key].shape == reference[key].shape for key in mine)
+    assert np.array_equal(exact.trace.control_index, trace.control_index)
+    assert exact.trace.qpos.shape == trace.qpos.shape
+    difference = exact.trace.fine["spring_torque_Nm"] - trace.fine["spring_torque_Nm"]
+    assert np.abs(difference).max() <= 1e-3
+    assert exact.metrics["R1_pass"] == result.metrics["R1_pass"]
 
 
 def test_the_readme_example_is_a_valid_drivetrain(tmp_path, capsys):

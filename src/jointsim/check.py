@@ -6,6 +6,8 @@ resonances of the linearised bench, the motor's limits at the voltage limit, and
 drivetrain can follow the default tightening at all. That last verdict is quasi-static: the motor
 follows theta_r = theta_t + T_ideal / k_path exactly, L di/dt and the spring's own dynamics are
 left out, so a "yes" is necessary, not sufficient. Exit status 0 if it can, 1 if it cannot.
+Last, whether the drivetrain is linear enough for the exact engine (`linearise.linearity`); a
+nonlinear one still runs on MuJoCo, so that verdict does not change the exit status.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from .drivetrain import (
     read_parameters,
     rotor_compliance_rad_per_Nm,
 )
-from .linearise import Mode, held_tool_system, modes
+from .linearise import Linearity, Mode, held_tool_system, linearity, modes
 from .scenario import Scenario, load_scenario
 from .screw import TwoZoneJoint, build_joint, ideal_torque
 from .tool import SpeedProfile, two_stage_profile
@@ -69,6 +71,7 @@ class CheckReport:
     demands: tuple[Demand, ...]
     current_step: CurrentStep
     scenario: Scenario
+    linearity: Linearity
 
     @property
     def torque_per_amp(self) -> float:
@@ -180,6 +183,7 @@ def assess(path: str | Path, overrides: Sequence[str] = ()) -> CheckReport:
         demands=demands,
         current_step=_current_step(scenario, plant, path_stiffness, demands[-1]),
         scenario=scenario,
+        linearity=linearity(train),
     )
 
 
@@ -231,9 +235,18 @@ def format_report(r: CheckReport) -> str:
     lines.append(f"    largest current step (acceleration jump at {step.time_s:.4f} s, end of "
                  f"{step.segment}): {abs(step.step_A):.1f} A, at least "
                  f"{step.slew_time_s * 1e3:.2f} ms with the voltage left over")
+    lines.append(_linearity_text(r.linearity))
     if not r.feasible:
         lines.append("  verdict: this drivetrain cannot follow the tightening at its voltage limit")
     return "\n".join(lines)
+
+
+def _linearity_text(verdict: Linearity) -> str:
+    if verdict.linear:
+        return (f"  exact engine (run.engine = \"exact\"): yes, linear: no contact, limits, "
+                f"friction loss or nonlinear stiffness; the model agrees with MuJoCo at "
+                f"{verdict.points} operating points to {verdict.deviation:.1e}")
+    return f"  exact engine (run.engine = \"exact\"): NO, not linear: {verdict.reason()}"
 
 
 def cmd_check(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from .exact import simulate_exact
 from .metrics import compute_metrics
 from .scenario import Scenario, build_bench, resolved_toml
 from .simulation import Bench, Listener, simulate
@@ -45,7 +46,8 @@ def run_bench(scenario: Scenario, bench: Bench, listener: Listener | None = None
               chunk_samples: int = 1000) -> RunResult:
     """Simulate an already built (possibly modified) bench of `scenario` and compute the
     metrics."""
-    trace = simulate(bench, listener=listener, chunk_samples=chunk_samples)
+    engine = simulate_exact if bench.run.engine == "exact" else simulate
+    trace = engine(bench, listener=listener, chunk_samples=chunk_samples)
     plant = bench.drivetrain.parameters()
     metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,
                               plant.spring_stiffness_Nm_per_rad, plant.voltage_limit_V)

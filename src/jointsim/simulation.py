@@ -37,6 +37,9 @@ class RunSettings:
 
     timestep_s: float = param(1e-5, unit="s", lo=1e-8, hi=1e-2, doc="physics step")
     integrator: str = param("RK4", choices=("RK4", "Euler", "implicitfast", "implicit"))
+    engine: str = param("mujoco", choices=("mujoco", "exact"),
+                        doc="mujoco: MuJoCo integrates the MJCF; exact: the exactly discretised "
+                            "linear model of a linear drivetrain (exact.py)")
     control_rate_Hz: float = param(20000.0, unit="Hz", lo=1.0, hi=1e7)
     delay_samples: int = param(1, lo=0, hi=1, doc="computation delay: 0 or 1 sample")
     seed: int = param(0, lo=0, hi=2**63 - 1, doc="seed of every random draw")
@@ -136,7 +139,7 @@ def simulate(bench: Bench, listener: Listener | None = None,
     model.opt.timestep = run.timestep_s
     model.opt.integrator = INTEGRATORS[run.integrator]
     substeps = run.substeps()
-    n_samples = math.ceil(bench.profile.duration_s / (substeps * run.timestep_s) - 1e-9)
+    n_samples = n_control_samples(bench)
     plant = train.parameters()
     circuit = ArmatureCircuit(plant.resistance_ohm, plant.inductance_H,
                               plant.torque_constant_Nm_per_A, plant.voltage_limit_V)
@@ -196,6 +199,12 @@ def simulate(bench: Bench, listener: Listener | None = None,
     trace = _build_trace(bench, rec, spring_coef, k_s, status, message)
     trace.extra["wall_time_s"] = time.perf_counter() - wall_start
     return trace
+
+
+def n_control_samples(bench: Bench) -> int:
+    """Control samples of a run: enough periods to cover the whole profile."""
+    period_s = bench.run.substeps() * bench.run.timestep_s
+    return math.ceil(bench.profile.duration_s / period_s - 1e-9)
 
 
 def _send_chunk(listener: Listener, bench: Bench, rec: _Recorder, spring_coef: np.ndarray,
@@ -258,13 +267,21 @@ def _check_health(d: mujoco.MjData, torque_error_Nm: float, bound_Nm: float,
                   warnings: list[str]) -> tuple[str, str]:
     """Divergence: a MuJoCo instability warning, a non-finite state or a torque error beyond
     the bound."""
-    if warnings or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or \
-            not math.isfinite(torque_error_Nm) or not np.all(np.isfinite(d.act)):
-        said = f" (MuJoCo: {warnings[0].strip()})" if warnings else ""
-        return "diverged", f"unstable physics at t = {d.time:.6f} s{said}"
+    unstable = bool(warnings) or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or \
+        not np.all(np.isfinite(d.act))
+    said = f" (MuJoCo: {warnings[0].strip()})" if warnings else ""
+    return check_divergence(d.time, torque_error_Nm, bound_Nm, unstable, said)
+
+
+def check_divergence(time_s: float, torque_error_Nm: float, bound_Nm: float,
+                     unstable: bool = False, said: str = "") -> tuple[str, str]:
+    """The divergence verdict of either engine: unstable (or non-finite) physics, or a torque
+    error beyond the bound; `said` adds what the physics engine reported."""
+    if unstable or not math.isfinite(torque_error_Nm):
+        return "diverged", f"unstable physics at t = {time_s:.6f} s{said}"
     if abs(torque_error_Nm) > bound_Nm:
         return "diverged", (f"torque error {torque_error_Nm:.1f} Nm beyond the divergence bound "
-                            f"{bound_Nm:g} Nm at t = {d.time:.6f} s")
+                            f"{bound_Nm:g} Nm at t = {time_s:.6f} s")
     return "completed", ""
 
 
