@@ -175,3 +175,15 @@ def test_the_exact_engine_refuses_a_nonlinear_drivetrain(tmp_path, capsys):
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert str(path) in err and "joint friction loss ('rotor')" in err and "mujoco" in err
     assert not (tmp_path / "run").exists()
+
+
+def test_streamed_chunks_of_the_exact_engine_add_up_to_its_trace():
+    chunks = []
+    result = run_scenario(load_scenario(overrides=OPEN_LOOP), stream=lambda bench: chunks.append,
+                          chunk_samples=500)
+    trace = result.trace
+    assert len(chunks) > 5 and chunks[-1].status == "completed"
+    for table in ("fine", "control"):
+        for key, series in getattr(trace, table).items():
+            joined = np.concatenate([getattr(chunk, table)[key] for chunk in chunks])
+            assert np.array_equal(joined, series), key
