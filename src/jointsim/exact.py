@@ -89,36 +89,41 @@ class ExactPlant:
     timestep_s: float
 
 
-def _piecewise_forcing(M: np.ndarray, nx: int, profile: SpeedProfile, start_s: float,
-                       h: float, boundaries: np.ndarray) -> np.ndarray:
-    """g over a step [start, start + h] that contains segment boundaries: the exact maps of the
-    constant-acceleration pieces, composed."""
-    ends = [*boundaries[(boundaries > start_s) & (boundaries < start_s + h)], start_s + h]
-    g, t = np.zeros(nx), start_s
-    for end in ends:
-        step = scipy.linalg.expm(M * (end - t))[:nx]
-        angle, speed, accel = profile.state_at(t)
-        g = step[:, :nx] @ g + step[:, nx:nx + 3] @ np.array([angle, speed, accel]) + \
-            step[:, nx + 4]
-        t = end
-    return g
+def _straddled_pieces(boundaries: np.ndarray, h: float, n_steps: int
+                      ) -> list[tuple[int, float, float]]:
+    """(step k, piece start, piece end) of every constant-acceleration piece of the steps that
+    contain segment boundaries strictly inside, in time order."""
+    pieces = []
+    for k in np.unique(np.floor(boundaries / h).astype(int)):
+        start, end = k * h, (k + 1) * h
+        inside = boundaries[(boundaries > start) & (boundaries < end)]
+        if 0 <= k < n_steps and inside.size:
+            cuts = [start, *inside, end]
+            pieces += [(int(k), a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+    return pieces
 
 
 def discretise(bench: AffineBench, profile: SpeedProfile, timestep_s: float,
                n_steps: int) -> ExactPlant:
-    """The exact step map of `bench` and the tool forcing of every step of the profile."""
+    """The exact step map of `bench` and the tool forcing of every step of the profile. Every
+    matrix exponential (the step's and those of the pieces of straddled steps) is one batched
+    call: small LAPACK calls one at a time cost milliseconds each on a loaded machine."""
     nx, h = len(bench.A), timestep_s
     M = _augmented(bench)
-    step = scipy.linalg.expm(M * h)[:nx]
+    boundaries = np.array([s.end_s for s in profile.segments])
+    pieces = _straddled_pieces(boundaries, h, n_steps)
+    durations = np.array([h] + [b - a for _, a, b in pieces])
+    maps = scipy.linalg.expm(M * durations[:, None, None])[:, :nx]
+    step = maps[0]
     times = np.arange(n_steps + 1) * h
     angle, speed, accel = profile.sample(times)
     forcing = np.column_stack([angle[:-1], speed[:-1], accel[:-1]]) @ step[:, nx:nx + 3].T + \
         step[:, nx + 4]
-    boundaries = np.array([s.end_s for s in profile.segments])
-    straddled = np.unique(np.floor(boundaries / h).astype(int))
-    for k in straddled[(straddled >= 0) & (straddled < n_steps)]:
-        if np.any((boundaries > times[k]) & (boundaries < times[k] + h)):
-            forcing[k] = _piecewise_forcing(M, nx, profile, times[k], h, boundaries)
+    for (k, start, _), piece in zip(pieces, maps[1:], strict=True):
+        # what the earlier pieces of step k left, carried on by this piece's exact map
+        carried = piece[:, :nx] @ forcing[k] if start > k * h else 0.0
+        forcing[k] = carried + piece[:, nx:nx + 3] @ np.array(profile.state_at(start)) + \
+            piece[:, nx + 4]
     return ExactPlant(phi=step[:, :nx], gamma=step[:, nx + 3], forcing=forcing,
                       tool_angle_rad=angle, tool_speed_rad_s=speed,
                       bench_dofs=bench.bench_dofs, timestep_s=h)

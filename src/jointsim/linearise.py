@@ -234,11 +234,14 @@ def affine_bench(train: Drivetrain) -> AffineBench:
     """The bench's affine model, differentiated at qpos = qvel = 0, no current, no voltage. It is
     the bench wherever `linearity(train).linear` holds."""
     plant = read_parameters(train)
-    dynamics = _BenchDynamics(train, _origin(train))
     with _circuit_installed(train, plant):
-        A, B, E = _jacobians(dynamics, _scales(train, plant))
-        f0 = dynamics(np.zeros(len(A)), 0.0)
-    return AffineBench(A=A, B=B, E=E, f0=f0, bench_dofs=train.bench_dofs)
+        return _affine(train, _BenchDynamics(train, _origin(train)), _scales(train, plant))
+
+
+def _affine(train: Drivetrain, origin: _BenchDynamics, scales: _Scales) -> AffineBench:
+    A, B, E = _jacobians(origin, scales)
+    return AffineBench(A=A, B=B, E=E, f0=origin(np.zeros(len(A)), 0.0),
+                       bench_dofs=train.bench_dofs)
 
 
 LINEARITY_TOLERANCE = 1e-6
@@ -351,14 +354,15 @@ def linearity(train: Drivetrain) -> Linearity:
     scales = _scales(train, plant)
     bench, tool = train.bench_dofs, train.tool_qpos
     columns = np.concatenate([scales.states, [scales.voltage_V], scales.tool])
-    affine = affine_bench(train)
-    J0 = np.column_stack([affine.A, affine.B, affine.E]) * columns
-    row_scale = np.abs(J0).max(axis=1)
     deviation = 0.0
     points = _operating_points(train, plant, scales)
+    dynamics = _BenchDynamics(train, _origin(train))
     with _circuit_installed(train, plant):
+        affine = _affine(train, dynamics, scales)
+        J0 = np.column_stack([affine.A, affine.B, affine.E]) * columns
+        row_scale = np.abs(J0).max(axis=1)
         for point in points:
-            dynamics = _BenchDynamics(train, point)
+            dynamics.point = point
             A, B, E = _jacobians(dynamics, scales)
             J = np.column_stack([A, B, E]) * columns
             n = len(bench)
