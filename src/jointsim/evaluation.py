@@ -42,6 +42,7 @@ from .scenario import (
     shortcut_overrides,
     with_choices,
 )
+from .screw import CONSTANT
 from .simulation import Bench, simulate
 from .tool import SpeedProfile
 
@@ -323,6 +324,9 @@ class ConstantLaw:
     def angle_at_torque(self, torque_Nm: float) -> float:
         raise ValueError("a constant-torque law reaches no target angle")
 
+    def compiled_form(self) -> np.ndarray:
+        return np.array([CONSTANT, self.torque_Nm, 0.0, self.snug_angle_rad])
+
 
 @dataclass(frozen=True)
 class StepSettings:
@@ -344,6 +348,11 @@ class _Step:
     def __call__(self, time_s: float) -> float:
         s = self.settings
         return s.to_Nm - s.from_Nm if time_s >= s.step_time_s else 0.0
+
+    def compiled_form(self) -> np.ndarray:
+        """[1 (a step), step time s, step size Nm] (see `controllers.design.scheduled_torque`)."""
+        s = self.settings
+        return np.array([1.0, s.step_time_s, s.to_Nm - s.from_Nm])
 
 
 def step_response(time_s: np.ndarray, torque_Nm: np.ndarray, settings: StepSettings

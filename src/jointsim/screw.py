@@ -3,6 +3,11 @@
 The law is a component with three methods (`torque`, `slope`, `angle_at_torque`) so that another
 joint (alignment zone, yield, a measured torque-angle curve) is a new class, not an edit of the
 simulation loop. The two-zone law of the design study is `TwoZoneJoint`.
+
+Compiled controllers evaluate the law inside numba code: a law that has a compiled form gives
+`compiled_form()`, a float array [kind, p1, p2, p3] that `law_torque` and `law_slope` evaluate
+(kind TWO_ZONE: c, k, theta_snug; kind CONSTANT: c). A law without one still works everywhere;
+the controllers then run their update in plain Python (`controllers.base`).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .compiled import jit
 from .errors import ScenarioError
 from .params import param
 from .units import deg_to_rad
@@ -82,6 +88,41 @@ class TwoZoneJoint:
             raise ValueError(f"target {torque_Nm} Nm is not above the prevailing torque "
                              f"{self.prevailing_Nm} Nm")
         return (torque_Nm - self.offset_Nm) / self.rate_Nm_per_rad
+
+    def compiled_form(self) -> np.ndarray:
+        """[TWO_ZONE, c, k, theta_snug] for `law_torque` / `law_slope`."""
+        return np.array([TWO_ZONE, self.prevailing_Nm, self.rate_Nm_per_rad,
+                         self.snug_angle_rad])
+
+
+TWO_ZONE, CONSTANT = 0.0, 1.0
+"""Kinds of compiled law forms (the first entry of `compiled_form()`)."""
+LAW_FORM_SIZE = 4
+
+
+def law_form(law: JointLaw) -> np.ndarray | None:
+    """The law's compiled form, or None if it has none."""
+    form = getattr(law, "compiled_form", None)
+    return None if form is None else np.asarray(form(), dtype=float)
+
+
+@jit()
+def law_torque(form: np.ndarray, theta_rad: float) -> float:
+    """T(theta) (Nm) of a compiled law form: the same arithmetic as the law's `torque`."""
+    if form[0] == CONSTANT:
+        return form[1]
+    prevailing, rate, snug = form[1], form[2], form[3]
+    if theta_rad <= snug:
+        return prevailing
+    return rate * theta_rad + (prevailing - rate * snug)
+
+
+@jit()
+def law_slope(form: np.ndarray, theta_rad: float) -> float:
+    """dT/dtheta (Nm/rad) of a compiled law form."""
+    if form[0] == CONSTANT or theta_rad <= form[3]:
+        return 0.0
+    return form[2]
 
 
 def named_rate_Nm_per_rad(settings: JointSettings, prevailing_Nm: float) -> float:

@@ -3,13 +3,22 @@
 A controller never reads MuJoCo state. It is designed from a `DesignContext` (the plant
 parameters it believes, the joint law it must emulate, its sample period) and then fed one
 Measurement per sample.
+
+Two ways to write one:
+- plain Python: subclass `Controller`, implement `reset` and `update(measurement) -> volts`
+  and fill `self.telemetry`; the simulation calls it once per sample (at Python speed);
+- compiled: subclass `KernelController` and give it a `ControllerKernel`, a numba function
+  `update(params, state, measurement, telemetry) -> volts` on float arrays (measurement order
+  MEASUREMENT_ORDER, telemetry in `telemetry_keys` order) with its parameter and initial state
+  arrays. The simulation loop then runs it compiled without returning to Python; the class's
+  own `update` calls the same function, so there is one implementation.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -58,6 +67,10 @@ class Controller(ABC):
     def update(self, measurement: Measurement) -> float:
         """The voltage command (V) for this sample."""
 
+    def kernel(self) -> ControllerKernel | None:
+        """The compiled form of this controller, or None (plain Python)."""
+        return None
+
     def state_vector(self) -> np.ndarray:
         """The controller's internal state as a flat vector (for the linear closed-loop analysis
         of `controllers.analysis`, which differentiates through `update`)."""
@@ -68,14 +81,43 @@ class Controller(ABC):
         raise NotImplementedError(f"{type(self).__name__} does not expose its state")
 
 
-def tool_angle_from_twist(measurement: Measurement, spring_stiffness_Nm_per_rad: float) -> float:
-    """theta_t_hat = theta - T_m / k_s: the tool angle implied by the motor angle and the torque."""
-    return measurement.motor_angle_rad - measurement.spring_torque_Nm / spring_stiffness_Nm_per_rad
+MEASUREMENT_ORDER = ("time_s", "current_A", "motor_angle_rad", "motor_speed_rad_s",
+                     "spring_torque_Nm")
+"""The order of a kernel's measurement array."""
 
 
-def reference_motor_angle(law: JointLaw, tool_angle_rad: float,
-                          spring_stiffness_Nm_per_rad: float, extra_torque_Nm: float = 0.0
-                          ) -> tuple[float, float]:
-    """(theta_r rad, T_ref Nm): the motor angle at which the spring gives the joint's torque."""
-    torque = float(law.torque(tool_angle_rad)) + extra_torque_Nm
-    return tool_angle_rad + torque / spring_stiffness_Nm_per_rad, torque
+@dataclass(frozen=True)
+class ControllerKernel:
+    """A compiled controller: `update(params, state, measurement, telemetry) -> volts`, a
+    `compiled.jit(compiled.KERNEL_SIGNATURE)` function that may change `state` and writes
+    `telemetry`; `params` and `initial_state` are float64 arrays (the state after `reset`)."""
+
+    update: Callable
+    params: np.ndarray
+    initial_state: np.ndarray = field(repr=False)
+
+
+class KernelController(Controller):
+    """A controller whose update is a `ControllerKernel`; subclasses set `self._kernel` in their
+    constructor (`design.compiled_law_and_schedule` gives the law and schedule forms it reads)."""
+
+    def __init__(self, context: DesignContext):
+        super().__init__(context)
+        self._kernel: ControllerKernel | None = None
+        self.state = np.zeros(0)
+
+    def kernel(self) -> ControllerKernel | None:
+        return self._kernel
+
+    def reset(self) -> None:
+        self.state = self._kernel.initial_state.copy()
+
+    def update(self, measurement: Measurement) -> float:
+        m = measurement
+        values = np.array([m.time_s, m.current_A, m.motor_angle_rad, m.motor_speed_rad_s,
+                           m.spring_torque_Nm], dtype=float)
+        telemetry = np.zeros(len(self.telemetry_keys))
+        command = self._kernel.update(self._kernel.params, self.state, values, telemetry)
+        self.telemetry.update(zip(self.telemetry_keys, telemetry.tolist(), strict=True))
+        return float(command)
+

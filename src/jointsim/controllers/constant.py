@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from ..compiled import KERNEL_SIGNATURE, jit
 from ..params import param
-from ..sensors import Measurement
-from .base import Controller, DesignContext
+from .base import ControllerKernel, DesignContext, KernelController
 
 
 @dataclass(frozen=True)
@@ -17,15 +20,20 @@ class ConstantParams:
     step_voltage_V: float = param(0.0, unit="V", lo=-1e4, hi=1e4, doc="voltage after the step")
 
 
-class ConstantController(Controller):
+@jit(KERNEL_SIGNATURE)
+def constant_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
+                    telemetry: np.ndarray) -> float:
+    """params = [voltage V, step time s (inf: no step), voltage after the step V]."""
+    return params[2] if measurement[0] >= params[1] else params[0]
+
+
+class ConstantController(KernelController):
+
     def __init__(self, context: DesignContext, params: ConstantParams):
         super().__init__(context)
         self.params = params
-
-    def reset(self) -> None:
-        pass
-
-    def update(self, measurement: Measurement) -> float:
-        p = self.params
-        stepped = p.step_time_s is not None and measurement.time_s >= p.step_time_s
-        return p.step_voltage_V if stepped else p.voltage_V
+        step = math.inf if params.step_time_s is None else params.step_time_s
+        self._kernel = ControllerKernel(
+            constant_update, np.array([params.voltage_V, step, params.step_voltage_V]),
+            np.zeros(0))
+        self.reset()

@@ -7,6 +7,10 @@ repeated in Python.
 The design model is written on the rotor joint's side of the actuator gear: motor torque
 K i with K = gear k_m, back-emf K w, inertia J = gear^2 J_m, friction b = gear^2 b_m (the
 parameters are stored reflected to the motor shaft, see `DrivetrainParameters`).
+
+The per-sample arithmetic (smoothed law, reference, feedforward, PID) is written once as `jit`
+functions on floats and arrays, used by the compiled controller kernels and, through the thin
+classes here, by Python callers; the classes hold no second copy of the formulas.
 """
 
 from __future__ import annotations
@@ -17,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from ..compiled import jit
 from ..drivetrain import DrivetrainParameters
 from ..errors import DesignError
-from ..screw import JointLaw
+from ..screw import LAW_FORM_SIZE, JointLaw, law_form, law_slope, law_torque
 from .base import DesignContext
 
 
@@ -86,6 +91,10 @@ class ReferenceState:
     jerk_rad_s3: float
 
 
+SMOOTH_SIZE = 3 + LAW_FORM_SIZE
+"""A smoothed law's form: [theta_snug, half width, slope jump, law form...]."""
+
+
 class SmoothedLaw:
     """The controller's own copy of the joint law with its kink at snug smoothed.
 
@@ -93,30 +102,56 @@ class SmoothedLaw:
     would have to jump. The copy blends the slope with a smoothstep over snug +- `width_rad`:
     T_s = T + dk (2 w (u^3 - u^4 / 2) - max(theta - snug, 0)), u = (theta - snug + w) / (2 w),
     exact for a law that is linear on both sides of snug and equal to T outside the blend.
-    The largest deviation, 3 dk w / 16, is at snug itself."""
+    The largest deviation, 3 dk w / 16, is at snug itself. `form` is what compiled code reads."""
 
     def __init__(self, law: JointLaw, width_rad: float):
+        form = law_form(law)
+        if form is None:
+            raise DesignError(f"the joint law {type(law).__name__} has no compiled form "
+                              "(compiled_form()), which the built-in controllers evaluate")
         self.law = law
         self.snug = float(law.snug_angle_rad)
         self.width = float(width_rad)
         probe = max(self.width, 1e-6)
         self.slope_jump = float(law.slope(self.snug + probe) - law.slope(self.snug - probe))
+        self.form = np.concatenate([[self.snug, self.width, self.slope_jump], form])
 
     def derivatives(self, theta_rad: float) -> tuple[float, float, float, float]:
         """(T Nm, dT/dtheta, d2T/dtheta2, d3T/dtheta3) of the smoothed copy at theta."""
-        law = self.law
-        torque, slope = float(law.torque(theta_rad)), float(law.slope(theta_rad))
-        w = self.width
-        if w <= 0.0 or abs(theta_rad - self.snug) >= w:
-            return torque, slope, 0.0, 0.0
-        dk = self.slope_jump
-        u = (theta_rad - self.snug + w) / (2.0 * w)
-        past = max(theta_rad - self.snug, 0.0)
-        torque += dk * (2.0 * w * (u**3 - 0.5 * u**4) - past)
-        slope += dk * ((3.0 * u**2 - 2.0 * u**3) - (1.0 if past > 0.0 else 0.0))
-        curvature = dk * 6.0 * u * (1.0 - u) / (2.0 * w)
-        third = dk * (6.0 - 12.0 * u) / (4.0 * w * w)
-        return torque, slope, curvature, third
+        return smoothed_derivatives(self.form, float(theta_rad))
+
+
+@jit()
+def smoothed_derivatives(smooth: np.ndarray, theta_rad: float
+                         ) -> tuple[float, float, float, float]:
+    """`SmoothedLaw.derivatives` on its form array."""
+    snug, w, dk = smooth[0], smooth[1], smooth[2]
+    law = smooth[3:]
+    torque, slope = law_torque(law, theta_rad), law_slope(law, theta_rad)
+    if w <= 0.0 or abs(theta_rad - snug) >= w:
+        return torque, slope, 0.0, 0.0
+    u = (theta_rad - snug + w) / (2.0 * w)
+    past = max(theta_rad - snug, 0.0)
+    # Float exponents: Python and compiled code both call pow(), bit for bit the same.
+    torque += dk * (2.0 * w * (u**3.0 - 0.5 * u**4.0) - past)
+    slope += dk * ((3.0 * u**2.0 - 2.0 * u**3.0) - (1.0 if past > 0.0 else 0.0))
+    curvature = dk * 6.0 * u * (1.0 - u) / (2.0 * w)
+    third = dk * (6.0 - 12.0 * u) / (4.0 * w * w)
+    return torque, slope, curvature, third
+
+
+@jit()
+def reference_values(smooth: np.ndarray, spring_Nm_per_rad: float, screw_inertia_kgm2: float,
+                     tool_angle_rad: float, tool_speed_rad_s: float, tool_accel_rad_s2: float,
+                     extra_torque_Nm: float) -> tuple[float, float, float, float, float]:
+    """`reference` as a tuple (T_ref, dT_ref/dt, w_r, a_r, j_r)."""
+    torque, slope, curv, third = smoothed_derivatives(smooth, tool_angle_rad)
+    w, a, k_s = tool_speed_rad_s, tool_accel_rad_s2, spring_Nm_per_rad
+    return (torque + screw_inertia_kgm2 * a + extra_torque_Nm,
+            slope * w,
+            w * (1.0 + slope / k_s),
+            a * (1.0 + slope / k_s) + curv * w * w / k_s,
+            (3.0 * curv * w * a + third * w**3.0) / k_s)
 
 
 def reference(law: SmoothedLaw, spring_Nm_per_rad: float, screw_inertia_kgm2: float,
@@ -127,78 +162,126 @@ def reference(law: SmoothedLaw, spring_Nm_per_rad: float, screw_inertia_kgm2: fl
     T_ref = T(theta_t) + J_s a_t; the motor follows theta_r = theta_t + T_ref / k_s, hence
     w_r = w_t (1 + T'/k_s), a_r = a_t (1 + T'/k_s) + T'' w_t^2 / k_s and
     j_r = (3 T'' w_t a_t + T''' w_t^3) / k_s."""
-    torque, slope, curv, third = law.derivatives(tool_angle_rad)
-    w, a, k_s = tool_speed_rad_s, tool_accel_rad_s2, spring_Nm_per_rad
-    return ReferenceState(
-        torque_Nm=torque + screw_inertia_kgm2 * a + extra_torque_Nm,
-        torque_rate_Nm_s=slope * w,
-        speed_rad_s=w * (1.0 + slope / k_s),
-        accel_rad_s2=a * (1.0 + slope / k_s) + curv * w * w / k_s,
-        jerk_rad_s3=(3.0 * curv * w * a + third * w**3) / k_s,
-    )
+    return ReferenceState(*reference_values(
+        law.form, spring_Nm_per_rad, screw_inertia_kgm2, float(tool_angle_rad),
+        float(tool_speed_rad_s), float(tool_accel_rad_s2), float(extra_torque_Nm)))
 
 
-def reference_motor_angle_now(law: SmoothedLaw, context: DesignContext, spring_Nm_per_rad: float,
-                              tool_state: np.ndarray, time_s: float) -> float:
-    """theta_r = theta_t + T_ref / k_s for a tool estimate [theta_t, w_t, a_t] at `time_s`."""
-    torque = (law.derivatives(tool_state[0])[0] + context.screw_inertia_kgm2 * tool_state[2]
-              + context.scheduled_torque_Nm(time_s))
-    return float(tool_state[0] + torque / spring_Nm_per_rad)
-
-
-def feedforward_current(plant: JointSidePlant, ref: ReferenceState) -> tuple[float, float]:
+@jit()
+def feedforward_current(inertia_kgm2: float, damping_Nms_per_rad: float,
+                        torque_constant_Nm_per_A: float, torque_Nm: float,
+                        torque_rate_Nm_s: float, speed_rad_s: float, accel_rad_s2: float,
+                        jerk_rad_s3: float) -> tuple[float, float]:
     """(i_ff A, di_ff/dt A/s): the current that makes the rotor follow the reference,
     i_ff = (J a_r + b w_r + T_ref) / K, and its rate (J j_r + b a_r + dT_ref/dt) / K."""
-    J, b, K = plant.inertia_kgm2, plant.damping_Nms_per_rad, plant.torque_constant_Nm_per_A
-    current = (J * ref.accel_rad_s2 + b * ref.speed_rad_s + ref.torque_Nm) / K
-    rate = (J * ref.jerk_rad_s3 + b * ref.accel_rad_s2 + ref.torque_rate_Nm_s) / K
+    J, b, K = inertia_kgm2, damping_Nms_per_rad, torque_constant_Nm_per_A
+    current = (J * accel_rad_s2 + b * speed_rad_s + torque_Nm) / K
+    rate = (J * jerk_rad_s3 + b * accel_rad_s2 + torque_rate_Nm_s) / K
     return current, rate
 
 
+@jit()
 def clamp(value: float, limit: float) -> float:
     return min(max(value, -limit), limit)
 
 
+SCHEDULE_SIZE = 3
+"""A torque schedule's form: [kind (0 none, 1 step), step time s, step size Nm]."""
+
+
+def schedule_form(context: DesignContext) -> np.ndarray | None:
+    """The compiled form of the context's torque schedule (zeros: none); None if it has none."""
+    schedule = context.torque_schedule
+    if schedule is None:
+        return np.zeros(SCHEDULE_SIZE)
+    form = getattr(schedule, "compiled_form", None)
+    return None if form is None else np.asarray(form(), dtype=float)
+
+
+def compiled_law_and_schedule(context: DesignContext) -> tuple[np.ndarray, np.ndarray]:
+    """The compiled forms of the context's joint law and torque schedule; a clear error if one
+    has none."""
+    law, schedule = law_form(context.law), schedule_form(context)
+    for form, what in ((law, f"joint law {type(context.law).__name__}"),
+                       (schedule, f"torque schedule {type(context.torque_schedule).__name__}")):
+        if form is None:
+            raise DesignError(f"the {what} has no compiled form (compiled_form()), which the "
+                              "built-in controllers evaluate")
+    return law, schedule
+
+
+@jit()
+def scheduled_torque(schedule: np.ndarray, time_s: float) -> float:
+    """The extra reference torque (Nm) of a schedule form at `time_s`."""
+    if schedule[0] == 1.0 and time_s >= schedule[1]:
+        return schedule[2]
+    return 0.0
+
+
+PID_GAINS_SIZE, PID_STATE_SIZE = 5, 4
+"""PID gains [kp, ki, kd, alpha, period s]; state [integral, filtered error, error, started]."""
+
+
+def pid_gains(kp: float, ki: float, kd: float, derivative_filter_hz: float,
+              period_s: float) -> np.ndarray:
+    alpha = 1.0 - math.exp(-2.0 * math.pi * derivative_filter_hz * period_s)
+    return np.array([kp, ki, kd, alpha, period_s])
+
+
+@jit()
+def pid_output(gains: np.ndarray, state: np.ndarray, error: float) -> float:
+    """kp e + integral + kd d(e_filtered)/dt for this sample's error (the derivative filter
+    starts on the first error)."""
+    if state[3] == 0.0:
+        state[1] = error
+        state[3] = 1.0
+    last = state[1]
+    state[1] += gains[3] * (error - state[1])
+    state[2] = error
+    return gains[0] * error + state[0] + gains[2] * (state[1] - last) / gains[4]
+
+
+@jit()
+def pid_integrate(gains: np.ndarray, state: np.ndarray) -> None:
+    """Add this sample's error to the integral (rectangle rule)."""
+    state[0] += gains[1] * state[2] * gains[4]
+
+
+@jit()
+def pid_integrate_unless_winding(gains: np.ndarray, state: np.ndarray, unclamped: float,
+                                 limit: float) -> None:
+    """Conditional integration: integrate unless |unclamped| >= limit and the error would push
+    the output further."""
+    if abs(unclamped) < limit or state[2] * unclamped < 0.0:
+        pid_integrate(gains, state)
+
 
 class PIDLoop:
     """Discrete PID: proportional, integral (rectangle rule, from the previous samples) and a
-    derivative of the first-order-filtered error. Anti-windup is the caller's: `integrate` is
-    called only when the output is not saturated in the direction the integral would push."""
+    derivative of the first-order-filtered error, on the `pid_*` functions. Anti-windup is the
+    caller's: it integrates only when the output is not saturated in the direction the
+    integral would push."""
 
     def __init__(self, kp: float, ki: float, kd: float, derivative_filter_hz: float,
                  period_s: float):
-        self.kp, self.ki, self.kd, self.period_s = kp, ki, kd, period_s
-        self.alpha = 1.0 - math.exp(-2.0 * math.pi * derivative_filter_hz * period_s)
-        self.reset()
+        self.gains = pid_gains(kp, ki, kd, derivative_filter_hz, period_s)
+        self.values = np.zeros(PID_STATE_SIZE)
 
-    def reset(self) -> None:
-        self.integral = 0.0
-        self._filtered: float | None = None
-        self._error = 0.0
+    @property
+    def integral(self) -> float:
+        return float(self.values[0])
 
     def output(self, error: float) -> float:
-        """kp e + integral + kd d(e_filtered)/dt for this sample's error."""
-        if self._filtered is None:
-            self._filtered = error
-        last = self._filtered
-        self._filtered += self.alpha * (error - self._filtered)
-        self._error = error
-        return (self.kp * error + self.integral
-                + self.kd * (self._filtered - last) / self.period_s)
+        return pid_output(self.gains, self.values, float(error))
 
-    def state(self) -> list[float]:
-        """[integral, filtered error] (the filter starts on the first error)."""
-        return [self.integral, self._error if self._filtered is None else self._filtered]
+    def integrate_unless_winding(self, unclamped: float, limit: float) -> None:
+        pid_integrate_unless_winding(self.gains, self.values, float(unclamped), float(limit))
 
-    def set_state(self, integral: float, filtered: float) -> None:
-        self.integral, self._filtered = float(integral), float(filtered)
 
-    def integrate(self) -> None:
-        """Add this sample's error to the integral."""
-        self.integral += self.ki * self._error * self.period_s
+def pid_state(state: np.ndarray) -> list[float]:
+    """[integral, filtered error] of a PID state (the filter starts on the first error)."""
+    return [float(state[0]), float(state[1] if state[3] else state[2])]
 
-    def integrate_unless_winding(self, unclamped: float, limit: float, sign: float = 1.0) -> None:
-        """Conditional integration: integrate unless |unclamped| >= limit and the error
-        (times `sign`, the sign of d output / d integral) would push it further."""
-        if abs(unclamped) < limit or sign * self._error * unclamped < 0.0:
-            self.integrate()
+
+def set_pid_state(state: np.ndarray, integral: float, filtered: float) -> None:
+    state[:] = (integral, filtered, state[2], 1.0)

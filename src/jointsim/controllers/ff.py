@@ -14,15 +14,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..compiled import KERNEL_SIGNATURE, jit
 from ..params import param
-from ..sensors import Measurement
-from .base import Controller, DesignContext
+from .base import ControllerKernel, DesignContext, KernelController
 from .design import (
+    PID_GAINS_SIZE,
+    PID_STATE_SIZE,
     JointSidePlant,
-    PIDLoop,
     clamp,
+    pid_gains,
+    pid_integrate_unless_winding,
+    pid_output,
+    pid_state,
+    set_pid_state,
 )
-from .observer import EstimatedToolReference, ToolReferenceParams
+from .observer import (
+    TOOL_REFERENCE_SIZE,
+    TOOL_REFERENCE_TELEMETRY,
+    TOOL_STATE_SIZE,
+    ToolReferenceParams,
+    tool_reference,
+    tool_reference_block,
+)
 
 
 @dataclass(frozen=True)
@@ -36,41 +49,53 @@ class FFParams(ToolReferenceParams):
     derivative_filter_hz: float = param(1000.0, unit="Hz", lo=0.0, hi=1e6, lo_open=True)
 
 
-class FFController(Controller):
-    telemetry_keys = EstimatedToolReference.TELEMETRY_KEYS + ("feedforward_voltage_V",)
+# Kernel parameters: [c1, c2, c3, v_max, PID gains, tool reference block];
+# state: [tool reference state, PID state].
+_GAINS = 4
+_REFERENCE = _GAINS + PID_GAINS_SIZE
+
+
+@jit(KERNEL_SIGNATURE)
+def ff_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
+              telemetry: np.ndarray) -> float:
+    """The ff kernel; telemetry = FFController.telemetry_keys."""
+    c1, c2, c3, limit = params[0], params[1], params[2], params[3]
+    gains = params[_GAINS:_REFERENCE]
+    pid = state[TOOL_STATE_SIZE:TOOL_STATE_SIZE + PID_STATE_SIZE]
+    theta_r, _, _, speed_r, accel_r, _ = tool_reference(
+        params[_REFERENCE:_REFERENCE + TOOL_REFERENCE_SIZE], state[:TOOL_STATE_SIZE],
+        measurement, telemetry)
+    v_ff = (accel_r + c1 * speed_r + c3 * measurement[4]) / c2
+    # The PID compares the reference and the motor at the same instant, the measurement's.
+    unclamped = v_ff + pid_output(gains, pid, theta_r - measurement[2])
+    pid_integrate_unless_winding(gains, pid, unclamped, limit)
+    telemetry[5] = v_ff
+    return clamp(unclamped, limit)
+
+
+class FFController(KernelController):
+    telemetry_keys = TOOL_REFERENCE_TELEMETRY + ("feedforward_voltage_V",)
 
     def __init__(self, context: DesignContext, params: FFParams):
         super().__init__(context)
         self.params = params
         self.plant = JointSidePlant.from_parameters(context.plant)
-        self.reference = EstimatedToolReference(context, self.plant, params)
-        self.pid = PIDLoop(params.kp_V_per_rad, params.ki_V_per_rad_s, params.kd_Vs_per_rad,
-                           params.derivative_filter_hz, context.period_s)
         p = self.plant
         J, K, R = p.inertia_kgm2, p.torque_constant_Nm_per_A, p.resistance_ohm
-        self.c1 = (K * K / R + p.damping_Nms_per_rad) / J
-        self.c2 = K / (J * R)
-        self.c3 = 1.0 / J
-
-    def reset(self) -> None:
-        self.reference.tool.reset()
-        self.pid.reset()
+        c1 = (K * K / R + p.damping_Nms_per_rad) / J
+        c2 = K / (J * R)
+        c3 = 1.0 / J
+        gains = pid_gains(params.kp_V_per_rad, params.ki_V_per_rad_s, params.kd_Vs_per_rad,
+                          params.derivative_filter_hz, context.period_s)
+        kernel_params = np.concatenate([[c1, c2, c3, p.voltage_limit_V], gains,
+                                        tool_reference_block(context, p, params)])
+        self._kernel = ControllerKernel(ff_update, kernel_params,
+                                        np.zeros(TOOL_STATE_SIZE + PID_STATE_SIZE))
+        self.reset()
 
     def state_vector(self) -> np.ndarray:
-        return np.concatenate([self.reference.tool.state(), self.pid.state()])
+        return np.concatenate([self.state[:3], pid_state(self.state[TOOL_STATE_SIZE:])])
 
     def set_state_vector(self, state: np.ndarray) -> None:
-        self.reference.tool.set_state(state[:3])
-        self.pid.set_state(*state[3:5])
-
-    def update(self, measurement: Measurement) -> float:
-        m = measurement
-        now, theta_r, ref = self.reference.update(m)
-        v_ff = (ref.accel_rad_s2 + self.c1 * ref.speed_rad_s
-                + self.c3 * m.spring_torque_Nm) / self.c2
-        # The PID compares the reference and the motor at the same instant, the measurement's.
-        unclamped = v_ff + self.pid.output(theta_r - m.motor_angle_rad)
-        limit = self.plant.voltage_limit_V
-        self.pid.integrate_unless_winding(unclamped, limit)
-        self.telemetry.update(self.reference.telemetry(now, theta_r), feedforward_voltage_V=v_ff)
-        return clamp(unclamped, limit)
+        self.state[:3], self.state[3] = state[:3], 1.0
+        set_pid_state(self.state[TOOL_STATE_SIZE:], *state[3:5])

@@ -17,16 +17,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..compiled import KERNEL_SIGNATURE, jit
 from ..params import param
-from ..sensors import Measurement
-from .base import Controller, DesignContext
+from .base import ControllerKernel, DesignContext, KernelController
 from .design import (
+    PID_GAINS_SIZE,
+    PID_STATE_SIZE,
     JointSidePlant,
-    PIDLoop,
     clamp,
     feedforward_current,
+    pid_gains,
+    pid_integrate_unless_winding,
+    pid_output,
+    pid_state,
+    set_pid_state,
 )
-from .observer import EstimatedToolReference, ToolReferenceParams
+from .observer import (
+    TOOL_REFERENCE_SIZE,
+    TOOL_REFERENCE_TELEMETRY,
+    TOOL_STATE_SIZE,
+    ToolReferenceParams,
+    tool_reference,
+    tool_reference_block,
+)
 
 
 @dataclass(frozen=True)
@@ -48,45 +61,60 @@ def current_pi_gains(plant: JointSidePlant, bandwidth_hz: float) -> tuple[float,
     return plant.inductance_H * wc, plant.resistance_ohm * wc
 
 
-class FFCurrentController(Controller):
-    telemetry_keys = EstimatedToolReference.TELEMETRY_KEYS + ("current_command_A",)
+# Kernel parameters: [J, b, K, R, L, v_max, outer PID gains, inner PI gains, tool reference
+# block]; state: [tool reference state, outer PID state, inner PI state].
+_OUTER = 6
+_INNER = _OUTER + PID_GAINS_SIZE
+_REFERENCE = _INNER + PID_GAINS_SIZE
+_OUTER_STATE = TOOL_STATE_SIZE
+_INNER_STATE = _OUTER_STATE + PID_STATE_SIZE
+
+
+@jit(KERNEL_SIGNATURE)
+def ff_current_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
+                      telemetry: np.ndarray) -> float:
+    """The ff_current kernel; telemetry = FFCurrentController.telemetry_keys."""
+    J, b, K, R, L, limit = params[0], params[1], params[2], params[3], params[4], params[5]
+    outer_gains, inner_gains = params[_OUTER:_INNER], params[_INNER:_REFERENCE]
+    outer = state[_OUTER_STATE:_INNER_STATE]
+    inner = state[_INNER_STATE:_INNER_STATE + PID_STATE_SIZE]
+    theta_r, torque_r, rate_r, speed_r, accel_r, jerk_r = tool_reference(
+        params[_REFERENCE:_REFERENCE + TOOL_REFERENCE_SIZE], state[:TOOL_STATE_SIZE],
+        measurement, telemetry)
+    i_ff, di_ff = feedforward_current(J, b, K, torque_r, rate_r, speed_r, accel_r, jerk_r)
+    i_cmd = i_ff + pid_output(outer_gains, outer, theta_r - measurement[2])
+    v_ff = K * measurement[3] + R * i_cmd + L * di_ff
+    unclamped = v_ff + pid_output(inner_gains, inner, i_cmd - measurement[1])
+    pid_integrate_unless_winding(inner_gains, inner, unclamped, limit)
+    pid_integrate_unless_winding(outer_gains, outer, unclamped, limit)
+    telemetry[5] = i_cmd
+    return clamp(unclamped, limit)
+
+
+class FFCurrentController(KernelController):
+    telemetry_keys = TOOL_REFERENCE_TELEMETRY + ("current_command_A",)
 
     def __init__(self, context: DesignContext, params: FFCurrentParams):
         super().__init__(context)
         self.params = params
-        self.plant = JointSidePlant.from_parameters(context.plant)
-        self.reference = EstimatedToolReference(context, self.plant, params)
-        self.outer = PIDLoop(params.kp_A_per_rad, params.ki_A_per_rad_s, params.kd_As_per_rad,
-                             params.derivative_filter_hz, context.period_s)
-        kp, ki = current_pi_gains(self.plant, params.current_bandwidth_hz)
-        self.inner = PIDLoop(kp, ki, 0.0, 1.0, context.period_s)
-
-    def reset(self) -> None:
-        self.reference.tool.reset()
-        self.outer.reset()
-        self.inner.reset()
+        self.plant = p = JointSidePlant.from_parameters(context.plant)
+        outer = pid_gains(params.kp_A_per_rad, params.ki_A_per_rad_s, params.kd_As_per_rad,
+                          params.derivative_filter_hz, context.period_s)
+        kp, ki = current_pi_gains(p, params.current_bandwidth_hz)
+        inner = pid_gains(kp, ki, 0.0, 1.0, context.period_s)
+        kernel_params = np.concatenate([
+            [p.inertia_kgm2, p.damping_Nms_per_rad, p.torque_constant_Nm_per_A,
+             p.resistance_ohm, p.inductance_H, p.voltage_limit_V], outer, inner,
+            tool_reference_block(context, p, params)])
+        self._kernel = ControllerKernel(ff_current_update, kernel_params,
+                                        np.zeros(TOOL_STATE_SIZE + 2 * PID_STATE_SIZE))
+        self.reset()
 
     def state_vector(self) -> np.ndarray:
-        return np.concatenate([self.reference.tool.state(), self.outer.state(), self.inner.state()])
+        return np.concatenate([self.state[:3], pid_state(self.state[_OUTER_STATE:]),
+                               pid_state(self.state[_INNER_STATE:])])
 
     def set_state_vector(self, state: np.ndarray) -> None:
-        self.reference.tool.set_state(state[:3])
-        self.outer.set_state(*state[3:5])
-        self.inner.set_state(*state[5:7])
-
-    def update(self, measurement: Measurement) -> float:
-        m, plant = measurement, self.plant
-        now, theta_r, ref = self.reference.update(m)
-        i_ff, di_ff = feedforward_current(plant, ref)
-        angle_error = theta_r - m.motor_angle_rad
-        i_cmd = i_ff + self.outer.output(angle_error)
-        v_ff = (plant.torque_constant_Nm_per_A * m.motor_speed_rad_s
-                + plant.resistance_ohm * i_cmd + plant.inductance_H * di_ff)
-        unclamped = v_ff + self.inner.output(i_cmd - m.current_A)
-        limit = plant.voltage_limit_V
-        if abs(unclamped) < limit or (i_cmd - m.current_A) * unclamped < 0.0:
-            self.inner.integrate()
-        if abs(unclamped) < limit or angle_error * unclamped < 0.0:
-            self.outer.integrate()
-        self.telemetry.update(self.reference.telemetry(now, theta_r), current_command_A=i_cmd)
-        return clamp(unclamped, limit)
+        self.state[:3], self.state[3] = state[:3], 1.0
+        set_pid_state(self.state[_OUTER_STATE:_INNER_STATE], *state[3:5])
+        set_pid_state(self.state[_INNER_STATE:], *state[5:7])

@@ -27,11 +27,30 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
+from ..compiled import KERNEL_SIGNATURE, jit
 from ..params import param
-from ..sensors import Measurement
-from .base import Controller, DesignContext
-from .design import JointSidePlant, SmoothedLaw, clamp, feedforward_current, reference, zoh
-from .observer import KalmanEstimator, bench_model, design_estimator
+from .base import ControllerKernel, DesignContext, KernelController
+from .design import (
+    SCHEDULE_SIZE,
+    SMOOTH_SIZE,
+    JointSidePlant,
+    SmoothedLaw,
+    clamp,
+    compiled_law_and_schedule,
+    feedforward_current,
+    reference_values,
+    scheduled_torque,
+    smoothed_derivatives,
+    zoh,
+)
+from .observer import (
+    bench_model,
+    design_estimator,
+    kalman_correct,
+    kalman_form,
+    kalman_form_size,
+    kalman_predict,
+)
 
 
 @dataclass(frozen=True)
@@ -104,17 +123,76 @@ def lq_gain(plant: JointSidePlant, params: LQGParams, period_s: float) -> np.nda
     return np.asarray(K)[0]
 
 
-def bench_estimator(plant: JointSidePlant, params: LQGParams,
-                    period_s: float) -> KalmanEstimator:
-    """The 7-state Kalman filter of `observer.bench_model` with the parameters' noise levels."""
-    p = params
-    model = bench_model(plant, p.tool_jerk_psd, p.disturbance_psd, p.voltage_psd,
-                        p.current_noise_A**2, p.angle_noise_rad**2, p.torque_noise_Nm**2,
-                        p.tool_accel_decay_per_s)
-    return KalmanEstimator(design_estimator(model, period_s))
+# Kernel parameters: [k_s, J_s, period s, delay samples, J, b, K, R, L, v_max, error limit Nm,
+# LQ gain (5), Kalman filter form, smoothed law form, schedule form];
+# state: [estimate (7), torque integral, feedback voltage, command in the drive, started].
+_GAIN = 11
+_FILTER = _GAIN + 5
+_FILTER_SIZE = kalman_form_size(7, 3)
+_SMOOTH = _FILTER + _FILTER_SIZE
+_SCHEDULE = _SMOOTH + SMOOTH_SIZE
+_INTEGRAL, _FEEDBACK, _HELD, _STARTED = 7, 8, 9, 10
 
 
-class LQGController(Controller):
+@jit(KERNEL_SIGNATURE)
+def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
+               telemetry: np.ndarray) -> float:
+    """The lqg kernel; telemetry = LQGController.telemetry_keys."""
+    k_s, screw_inertia, period, delay = params[0], params[1], params[2], params[3]
+    J, b, K, R, L, limit = params[4], params[5], params[6], params[7], params[8], params[9]
+    gain = params[_GAIN:_FILTER]
+    filter_form = params[_FILTER:_SMOOTH]
+    smooth = params[_SMOOTH:_SCHEDULE]
+    schedule = params[_SCHEDULE:_SCHEDULE + SCHEDULE_SIZE]
+    time_s, current, angle, torque = measurement[0], measurement[1], measurement[2], measurement[4]
+    x = state[:7]
+    if state[_STARTED] == 0.0:
+        x[:] = 0.0
+        x[0], x[1], x[3] = current, angle, angle - torque / k_s
+        # The drive holds the voltage that keeps the preloaded rest current until the first
+        # command lands.
+        state[_HELD] = R * current
+        state[_STARTED] = 1.0
+    kalman_correct(filter_form, 7, 3, x, np.array([current, angle, torque]))
+    now = x.copy()
+    torque_now = (smoothed_derivatives(smooth, now[3])[0] + screw_inertia * now[5]
+                  + scheduled_torque(schedule, time_s))
+    acting_time = time_s
+    if delay != 0.0:
+        kalman_predict(filter_form, 7, x, state[_HELD])
+        acting_time += period
+    ahead = x.copy()
+    torque_r, rate_r, speed_r, accel_r, jerk_r = reference_values(
+        smooth, k_s, screw_inertia, ahead[3], ahead[4], ahead[5],
+        scheduled_torque(schedule, acting_time))
+    i_ff, di_ff = feedforward_current(J, b, K, torque_r, rate_r, speed_r, accel_r, jerk_r)
+    i_ff -= ahead[6] / K
+    v_ff = R * i_ff + K * speed_r + L * di_ff
+    twist_error = ahead[1] - ahead[3] - torque_r / k_s
+    twist_limit = params[10] / k_s
+    errors = np.array([ahead[0] - i_ff, ahead[2] - speed_r, clamp(twist_error, twist_limit),
+                       state[_INTEGRAL]])
+    feedback = (1.0 - gain[4]) * state[_FEEDBACK] - gain[:4] @ errors
+    unclamped = v_ff + feedback
+    command = clamp(unclamped, limit)
+    # What the feedback really delivered (anti-windup of its own memory).
+    state[_FEEDBACK] = command - v_ff
+    torque_error = torque - torque_now
+    # Integrate only while neither the voltage nor the error the law sees is clamped.
+    if abs(unclamped) < limit and abs(twist_error) < twist_limit:
+        state[_INTEGRAL] += torque_error * period
+    if delay != 0.0:
+        state[_HELD] = command
+    else:
+        kalman_predict(filter_form, 7, x, command)
+    # Telemetry at the measurement instant, so that it lines up with the trace.
+    telemetry[0], telemetry[1] = now[3] + torque_now / k_s, torque_now
+    telemetry[2], telemetry[3], telemetry[4], telemetry[5] = now[3], now[4], now[5], now[6]
+    telemetry[6], telemetry[7] = v_ff, state[_INTEGRAL]
+    return command
+
+
+class LQGController(KernelController):
     telemetry_keys = ("reference_motor_angle_rad", "reference_torque_Nm",
                       "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
                       "estimated_tool_accel_rad_s2", "estimated_disturbance_Nm",
@@ -122,86 +200,31 @@ class LQGController(Controller):
 
     def __init__(self, context: DesignContext, params: LQGParams):
         super().__init__(context)
-        self.params = params
-        self.plant = JointSidePlant.from_parameters(context.plant)
-        self.law = SmoothedLaw(context.law, params.kink_smoothing_rad)
-        self.gain = lq_gain(self.plant, params, context.period_s)
-        p = params
-        self.estimator = bench_estimator(self.plant, p, context.period_s)
+        self.params = p = params
+        self.plant = plant = JointSidePlant.from_parameters(context.plant)
+        _, schedule = compiled_law_and_schedule(context)
+        law = SmoothedLaw(context.law, p.kink_smoothing_rad)
+        model = bench_model(plant, p.tool_jerk_psd, p.disturbance_psd, p.voltage_psd,
+                            p.current_noise_A**2, p.angle_noise_rad**2, p.torque_noise_Nm**2,
+                            p.tool_accel_decay_per_s)
+        estimator = design_estimator(model, context.period_s)
+        kernel_params = np.concatenate([
+            [plant.spring_Nm_per_rad, context.screw_inertia_kgm2, context.period_s,
+             context.delay_samples, plant.inertia_kgm2, plant.damping_Nms_per_rad,
+             plant.torque_constant_Nm_per_A, plant.resistance_ohm, plant.inductance_H,
+             plant.voltage_limit_V, p.error_limit_Nm],
+            lq_gain(plant, p, context.period_s), kalman_form(estimator), law.form, schedule])
+        self._kernel = ControllerKernel(lqg_update, kernel_params, np.zeros(11))
         self.reset()
-
-    def reset(self) -> None:
-        self._started = False
-        self._integral = 0.0
-        self._last_command = 0.0
-        self._feedback = 0.0
-
-    def _start(self, m: Measurement) -> None:
-        k_s = self.plant.spring_Nm_per_rad
-        self.estimator.start([m.current_A, m.motor_angle_rad, 0.0,
-                              m.motor_angle_rad - m.spring_torque_Nm / k_s, 0.0, 0.0, 0.0])
-        # The drive holds the voltage that keeps the preloaded rest current until the first
-        # command lands.
-        self._last_command = self.plant.resistance_ohm * m.current_A
-        self._started = True
 
     def state_vector(self) -> np.ndarray:
         # The command in the drive is state only with a computation delay.
-        held = [self._last_command] if self.context.delay_samples else []
-        return np.concatenate([self.estimator.x, [self._integral, self._feedback], held])
+        held = [_HELD] if self.context.delay_samples else []
+        return self.state[[*range(7), _INTEGRAL, _FEEDBACK, *held]]
 
     def set_state_vector(self, state: np.ndarray) -> None:
-        self.estimator.start(state[:7])
-        self._integral, self._feedback = float(state[7]), float(state[8])
+        self.state[:7] = state[:7]
+        self.state[_INTEGRAL], self.state[_FEEDBACK] = state[7], state[8]
         if self.context.delay_samples:
-            self._last_command = float(state[9])
-        self._started = True
-
-    def update(self, measurement: Measurement) -> float:
-        m, ctx, plant = measurement, self.context, self.plant
-        if not self._started:
-            self._start(m)
-        now = self.estimator.correct(np.array([m.current_A, m.motor_angle_rad,
-                                               m.spring_torque_Nm])).copy()
-        torque_now = self.law.derivatives(now[3])[0] + ctx.screw_inertia_kgm2 * now[5] \
-            + ctx.scheduled_torque_Nm(m.time_s)
-        acting_time = m.time_s
-        if ctx.delay_samples:
-            state = self.estimator.predict(self._last_command).copy()
-            acting_time += ctx.period_s
-        else:
-            state = now.copy()
-        k_s = plant.spring_Nm_per_rad
-        ref = reference(self.law, k_s, ctx.screw_inertia_kgm2, state[3], state[4], state[5],
-                        ctx.scheduled_torque_Nm(acting_time))
-        i_ff, di_ff = feedforward_current(plant, ref)
-        i_ff -= state[6] / plant.torque_constant_Nm_per_A
-        v_ff = (plant.resistance_ohm * i_ff + plant.torque_constant_Nm_per_A * ref.speed_rad_s
-                + plant.inductance_H * di_ff)
-        twist_error = state[1] - state[3] - ref.torque_Nm / k_s
-        twist_limit = self.params.error_limit_Nm / k_s
-        errors = np.array([state[0] - i_ff, state[2] - ref.speed_rad_s,
-                           clamp(twist_error, twist_limit), self._integral])
-        gain = self.gain
-        feedback = (1.0 - gain[4]) * self._feedback - float(gain[:4] @ errors)
-        unclamped = v_ff + feedback
-        limit = plant.voltage_limit_V
-        command = clamp(unclamped, limit)
-        # What the feedback really delivered (anti-windup of its own memory).
-        self._feedback = command - v_ff
-        torque_error = m.spring_torque_Nm - torque_now
-        # Integrate only while neither the voltage nor the error the law sees is clamped.
-        if abs(unclamped) < limit and abs(twist_error) < twist_limit:
-            self._integral += torque_error * ctx.period_s
-        if ctx.delay_samples:
-            self._last_command = command
-        else:
-            self.estimator.predict(command)
-        # Telemetry at the measurement instant, so that it lines up with the trace.
-        self.telemetry.update(
-            reference_motor_angle_rad=now[3] + torque_now / k_s,
-            reference_torque_Nm=torque_now, estimated_tool_angle_rad=now[3],
-            estimated_tool_speed_rad_s=now[4], estimated_tool_accel_rad_s2=now[5],
-            estimated_disturbance_Nm=now[6], feedforward_voltage_V=v_ff,
-            torque_integral_Nms=self._integral)
-        return command
+            self.state[_HELD] = state[9]
+        self.state[_STARTED] = 1.0

@@ -17,7 +17,8 @@ measured through theta - T_m / k_s, for the feedforward controllers.
 
 The gains come from python-control's `dlqe` on the zero-order-hold model with the process noise
 discretised exactly (Van Loan). The estimator runs as predict/correct:
-x(k|k) = x(k|k-1) + M (y(k) - C x(k|k-1)),  x(k+1|k) = Ad x(k|k) + Bd u(k).
+x(k|k) = x(k|k-1) + M (y(k) - C x(k|k-1)),  x(k+1|k) = Ad x(k|k) + Bd u(k), compiled
+(`kalman_correct`, `kalman_predict` on the arrays of `kalman_form`).
 """
 
 from __future__ import annotations
@@ -28,15 +29,18 @@ import control
 import numpy as np
 import scipy.linalg
 
+from ..compiled import jit
 from ..params import param
-from ..sensors import Measurement
 from .base import DesignContext
 from .design import (
+    SCHEDULE_SIZE,
+    SMOOTH_SIZE,
     JointSidePlant,
-    ReferenceState,
     SmoothedLaw,
-    reference,
-    reference_motor_angle_now,
+    compiled_law_and_schedule,
+    reference_values,
+    scheduled_torque,
+    smoothed_derivatives,
     zoh,
 )
 
@@ -141,62 +145,31 @@ def design_estimator(model: LinearModel, period_s: float) -> EstimatorDesign:
     return EstimatorDesign(Ad, Bd, model.C, gain, P, innovation)
 
 
-class KalmanEstimator:
-    """The running filter: `start` from a first state, then `correct` and `predict` each sample."""
-
-    def __init__(self, design: EstimatorDesign):
-        self.design = design
-        self.x = np.zeros(design.Ad.shape[0])
-
-    def start(self, x0: np.ndarray) -> None:
-        self.x = np.array(x0, dtype=float)
-
-    def correct(self, y: np.ndarray) -> np.ndarray:
-        d = self.design
-        self.x = self.x + d.gain @ (y - d.C @ self.x)
-        return self.x
-
-    def predict(self, u: float) -> np.ndarray:
-        d = self.design
-        self.x = d.Ad @ self.x + d.Bd[:, 0] * u
-        return self.x
+def kalman_form(design: EstimatorDesign) -> np.ndarray:
+    """The running filter's matrices as one array for `kalman_correct` / `kalman_predict`:
+    [Ad (n x n), Bd (n), C (p x n), gain transposed (p x n)]. The gain keeps its transposed
+    (column-major) layout so that its product runs the same BLAS routine as in numpy."""
+    return np.concatenate([design.Ad.ravel(), design.Bd[:, 0], design.C.ravel(),
+                           design.gain.T.ravel()])
 
 
-class ToolEstimator:
-    """The tool's angle, speed and acceleration from theta - T_m / k_s (a 3-state Kalman filter).
+def kalman_form_size(n: int, p: int) -> int:
+    return n * n + n + 2 * p * n
 
-    `update` returns the corrected estimate now and the estimate at the instant the next
-    command takes effect (the same without computation delay, the one-step prediction with)."""
 
-    def __init__(self, spring_Nm_per_rad: float, tool_jerk_psd: float, angle_noise_rad: float,
-                 torque_noise_Nm: float, period_s: float, delay_samples: int):
-        self.spring = spring_Nm_per_rad
-        variance = angle_noise_rad**2 + (torque_noise_Nm / spring_Nm_per_rad)**2
-        self.filter = KalmanEstimator(design_estimator(tool_model(tool_jerk_psd, variance),
-                                                       period_s))
-        self.delay_samples = delay_samples
-        self.started = False
+@jit()
+def kalman_correct(form: np.ndarray, n: int, p: int, x: np.ndarray, y: np.ndarray) -> None:
+    """x(k|k) = x(k|k-1) + M (y(k) - C x(k|k-1)), in place."""
+    C = form[n * n + n:n * n + n + p * n].reshape(p, n)
+    gain = form[n * n + n + p * n:n * n + n + 2 * p * n].reshape(p, n).T
+    x[:] = x + gain @ (y - C @ x)
 
-    def reset(self) -> None:
-        self.started = False
 
-    def state(self) -> np.ndarray:
-        return self.filter.x.copy()
-
-    def set_state(self, state: np.ndarray) -> None:
-        self.filter.start(state)
-        self.started = True
-
-    def update(self, motor_angle_rad: float, spring_torque_Nm: float
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """([theta_t, w_t, a_t] now, the same where the next command acts)."""
-        measured = motor_angle_rad - spring_torque_Nm / self.spring
-        if not self.started:
-            self.filter.start([measured, 0.0, 0.0])
-            self.started = True
-        now = self.filter.correct(np.array([measured])).copy()
-        ahead = self.filter.predict(0.0)
-        return now, (ahead.copy() if self.delay_samples else now)
+@jit()
+def kalman_predict(form: np.ndarray, n: int, x: np.ndarray, u: float) -> None:
+    """x(k+1|k) = Ad x(k|k) + Bd u(k), in place."""
+    Ad = form[:n * n].reshape(n, n)
+    x[:] = Ad @ x + form[n * n:n * n + n] * u
 
 
 @dataclass(frozen=True)
@@ -213,36 +186,63 @@ class ToolReferenceParams:
                                       doc="half width of the smoothed snug kink in the reference")
 
 
-class EstimatedToolReference:
-    """The reference of ff and ff_current: the tool's motion from a ToolEstimator, turned into
+TOOL_REFERENCE_TELEMETRY = ("reference_motor_angle_rad", "reference_torque_Nm",
+                            "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
+                            "estimated_tool_accel_rad_s2")
+TOOL_FORM_SIZE = kalman_form_size(3, 1)
+TOOL_STATE_SIZE = 4
+"""The tool estimate [theta_t, w_t, a_t] and a started flag."""
+# The block of parameters `tool_reference` reads: [k_s, J_s, period s, delay samples,
+# tool filter form, smoothed law form, schedule form].
+_FILTER = 4
+_SMOOTH = _FILTER + TOOL_FORM_SIZE
+_SCHEDULE = _SMOOTH + SMOOTH_SIZE
+TOOL_REFERENCE_SIZE = _SCHEDULE + SCHEDULE_SIZE
+
+
+def tool_reference_block(context: DesignContext, plant: JointSidePlant,
+                         params: ToolReferenceParams) -> np.ndarray:
+    """The reference of ff and ff_current as a parameter block for `tool_reference`: the tool
+    estimator's filter (from theta - T_m / k_s, a 3-state Kalman filter) and the controller's
+    smoothed copy of the joint law."""
+    k_s = plant.spring_Nm_per_rad
+    variance = params.angle_noise_rad**2 + (params.torque_noise_Nm / k_s)**2
+    design = design_estimator(tool_model(params.tool_jerk_psd, variance), context.period_s)
+    _, schedule = compiled_law_and_schedule(context)
+    law = SmoothedLaw(context.law, params.kink_smoothing_rad)
+    return np.concatenate([[k_s, context.screw_inertia_kgm2, context.period_s,
+                            context.delay_samples], kalman_form(design), law.form, schedule])
+
+
+@jit()
+def tool_reference(block: np.ndarray, state: np.ndarray, measurement: np.ndarray,
+                   telemetry: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """The reference of ff and ff_current: the tool's motion from the tool estimator, turned into
     the motor-angle reference at the measurement instant (theta_r, for the feedback) and into
-    the reference state where the command will act (one sample later with a delay)."""
+    the reference where the command will act (one sample later with a delay).
 
-    TELEMETRY_KEYS = ("reference_motor_angle_rad", "reference_torque_Nm",
-                      "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
-                      "estimated_tool_accel_rad_s2")
-
-    def __init__(self, context: DesignContext, plant: JointSidePlant,
-                 params: ToolReferenceParams):
-        self.context, self.spring_Nm_per_rad = context, plant.spring_Nm_per_rad
-        self.law = SmoothedLaw(context.law, params.kink_smoothing_rad)
-        self.tool = ToolEstimator(plant.spring_Nm_per_rad, params.tool_jerk_psd,
-                                  params.angle_noise_rad, params.torque_noise_Nm,
-                                  context.period_s, context.delay_samples)
-
-    def update(self, m: Measurement) -> tuple[np.ndarray, float, ReferenceState]:
-        """(tool estimate now [angle, speed, accel], theta_r now rad, reference where the
-        command acts)."""
-        ctx, k_s = self.context, self.spring_Nm_per_rad
-        now, acting = self.tool.update(m.motor_angle_rad, m.spring_torque_Nm)
-        theta_r = reference_motor_angle_now(self.law, ctx, k_s, now, m.time_s)
-        acting_time = m.time_s + ctx.delay_samples * ctx.period_s
-        ref = reference(self.law, k_s, ctx.screw_inertia_kgm2, acting[0], acting[1], acting[2],
-                        ctx.scheduled_torque_Nm(acting_time))
-        return now, theta_r, ref
-
-    def telemetry(self, now: np.ndarray, theta_r: float) -> dict[str, float]:
-        return dict(reference_motor_angle_rad=theta_r,
-                    reference_torque_Nm=(theta_r - now[0]) * self.spring_Nm_per_rad,
-                    estimated_tool_angle_rad=now[0], estimated_tool_speed_rad_s=now[1],
-                    estimated_tool_accel_rad_s2=now[2])
+    Returns (theta_r, T_ref, dT_ref/dt, w_r, a_r, j_r); writes TOOL_REFERENCE_TELEMETRY into the
+    first telemetry entries. state: TOOL_STATE_SIZE entries."""
+    k_s, screw_inertia, period, delay = block[0], block[1], block[2], block[3]
+    filter_form = block[_FILTER:_SMOOTH]
+    smooth = block[_SMOOTH:_SCHEDULE]
+    schedule = block[_SCHEDULE:TOOL_REFERENCE_SIZE]
+    time_s = measurement[0]
+    x = state[:3]
+    measured = measurement[2] - measurement[4] / k_s
+    if state[3] == 0.0:
+        x[0], x[1], x[2] = measured, 0.0, 0.0
+        state[3] = 1.0
+    kalman_correct(filter_form, 3, 1, x, np.array([measured]))
+    now = x.copy()
+    kalman_predict(filter_form, 3, x, 0.0)
+    acting = x if delay != 0.0 else now
+    torque_now = (smoothed_derivatives(smooth, now[0])[0] + screw_inertia * now[2]
+                  + scheduled_torque(schedule, time_s))
+    theta_r = now[0] + torque_now / k_s
+    acting_time = time_s + delay * period
+    ref = reference_values(smooth, k_s, screw_inertia, acting[0], acting[1], acting[2],
+                           scheduled_torque(schedule, acting_time))
+    telemetry[0], telemetry[1] = theta_r, (theta_r - now[0]) * k_s
+    telemetry[2], telemetry[3], telemetry[4] = now[0], now[1], now[2]
+    return theta_r, ref[0], ref[1], ref[2], ref[3], ref[4]

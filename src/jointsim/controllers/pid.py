@@ -17,10 +17,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..compiled import KERNEL_SIGNATURE, jit
 from ..params import param
-from ..sensors import Measurement
-from .base import Controller, DesignContext, reference_motor_angle, tool_angle_from_twist
-from .design import PIDLoop, clamp
+from ..screw import LAW_FORM_SIZE, law_torque
+from .base import ControllerKernel, DesignContext, KernelController
+from .design import (
+    PID_GAINS_SIZE,
+    PID_STATE_SIZE,
+    SCHEDULE_SIZE,
+    clamp,
+    compiled_law_and_schedule,
+    pid_gains,
+    pid_integrate_unless_winding,
+    pid_output,
+    pid_state,
+    scheduled_torque,
+    set_pid_state,
+)
 
 
 @dataclass(frozen=True)
@@ -31,34 +44,47 @@ class PIDParams:
     derivative_filter_hz: float = param(1000.0, unit="Hz", lo=0.0, hi=1e6, lo_open=True)
 
 
-class PIDController(Controller):
+# Kernel parameters: [k_s, v_max, PID gains, law form, schedule form].
+_GAINS = 2
+_LAW = _GAINS + PID_GAINS_SIZE
+_SCHEDULE = _LAW + LAW_FORM_SIZE
+
+
+@jit(KERNEL_SIGNATURE)
+def pid_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
+               telemetry: np.ndarray) -> float:
+    """The PID kernel; state = the PID state, telemetry = PIDController.telemetry_keys."""
+    k_s, limit = params[0], params[1]
+    gains = params[_GAINS:_LAW]
+    time_s, motor_angle, torque = measurement[0], measurement[2], measurement[4]
+    tool = motor_angle - torque / k_s
+    torque_ref = (law_torque(params[_LAW:_SCHEDULE], tool)
+                  + scheduled_torque(params[_SCHEDULE:_SCHEDULE + SCHEDULE_SIZE], time_s))
+    theta_r = tool + torque_ref / k_s
+    error = theta_r - motor_angle
+    unclamped = pid_output(gains, state, error)
+    pid_integrate_unless_winding(gains, state, unclamped, limit)
+    telemetry[0], telemetry[1], telemetry[2] = theta_r, torque_ref, error
+    return clamp(unclamped, limit)
+
+
+class PIDController(KernelController):
     telemetry_keys = ("reference_motor_angle_rad", "reference_torque_Nm", "angle_error_rad")
 
     def __init__(self, context: DesignContext, params: PIDParams):
         super().__init__(context)
         self.params = params
-        self.pid = PIDLoop(params.kp_V_per_rad, params.ki_V_per_rad_s, params.kd_Vs_per_rad,
-                           params.derivative_filter_hz, context.period_s)
-
-    def reset(self) -> None:
-        self.pid.reset()
+        law, schedule = compiled_law_and_schedule(context)
+        plant = context.plant
+        gains = pid_gains(params.kp_V_per_rad, params.ki_V_per_rad_s, params.kd_Vs_per_rad,
+                          params.derivative_filter_hz, context.period_s)
+        kernel_params = np.concatenate([[plant.spring_stiffness_Nm_per_rad,
+                                         plant.voltage_limit_V], gains, law, schedule])
+        self._kernel = ControllerKernel(pid_update, kernel_params, np.zeros(PID_STATE_SIZE))
+        self.reset()
 
     def state_vector(self) -> np.ndarray:
-        return np.array(self.pid.state())
+        return np.array(pid_state(self.state))
 
     def set_state_vector(self, state: np.ndarray) -> None:
-        self.pid.set_state(*state)
-
-    def update(self, measurement: Measurement) -> float:
-        ctx = self.context
-        k_s = ctx.plant.spring_stiffness_Nm_per_rad
-        tool = tool_angle_from_twist(measurement, k_s)
-        theta_r, torque_ref = reference_motor_angle(ctx.law, tool, k_s,
-                                                    ctx.scheduled_torque_Nm(measurement.time_s))
-        error = theta_r - measurement.motor_angle_rad
-        unclamped = self.pid.output(error)
-        limit = ctx.plant.voltage_limit_V
-        self.pid.integrate_unless_winding(unclamped, limit)
-        self.telemetry.update(reference_motor_angle_rad=theta_r, reference_torque_Nm=torque_ref,
-                              angle_error_rad=error)
-        return clamp(unclamped, limit)
+        set_pid_state(self.state, *state)

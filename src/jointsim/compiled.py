@@ -1,0 +1,144 @@
+"""Compiled code support: numba when it is there and enabled, plain Python otherwise.
+
+Every compiled function in jointsim is written once, as Python that numba can compile. `jit`
+compiles it with numba's on-disk cache (`cache=True`: the cache lives in `__pycache__` beside the
+installed source, or in numba's user cache folder when that is read-only; never in the working
+directory). With numba missing, or `NUMBA_DISABLE_JIT=1`, the same functions run as Python, and
+`ENABLED` is False: callers then take the plain-Python route (same arithmetic, same order).
+
+The controller kernels share one signature, `KERNEL_SIGNATURE`; the simulation loop takes a
+kernel as a first-class function of that type, so the loop is compiled (and cached) once for
+every controller rather than once per controller.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+from collections.abc import Callable
+
+try:
+    import numba
+    from numba import types
+    from numba.extending import intrinsic, overload
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps Python usable
+    numba = None
+
+ENABLED = numba is not None and os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
+"""True when functions decorated with `jit` are compiled."""
+
+
+def jit(signature=None) -> Callable:
+    """Decorator: numba `njit(signature, cache=True)` if compiling, else the function itself."""
+
+    def decorate(fn: Callable) -> Callable:
+        if numba is None:
+            return fn
+        if signature is None:
+            return numba.njit(cache=True)(fn)
+        return numba.njit(signature, cache=True)(fn)
+
+    return decorate
+
+
+def python_of(fn: Callable) -> Callable:
+    """The plain-Python function behind a `jit` function (itself when not compiled)."""
+    return getattr(fn, "py_func", fn)
+
+
+if numba is not None:
+    ARRAY = types.float64[::1]
+    INT_ARRAY = types.int64[::1]
+    TABLE = types.float64[:, ::1]
+    KERNEL_SIGNATURE = types.float64(ARRAY, ARRAY, ARRAY, ARRAY)
+    """update(params, state, measurement, telemetry) -> voltage command (V)."""
+    PLANT_STEP_SIGNATURE = types.void(INT_ARRAY, ARRAY, TABLE, ARRAY, ARRAY, ARRAY, types.int64,
+                                      types.float64)
+    """step(ints, reals, table, qpos, qvel, act, step_index, held_voltage_V)."""
+    KERNEL_TYPE = types.FunctionType(KERNEL_SIGNATURE)
+    PLANT_STEP_TYPE = types.FunctionType(PLANT_STEP_SIGNATURE)
+else:  # pragma: no cover
+    KERNEL_SIGNATURE = PLANT_STEP_SIGNATURE = KERNEL_TYPE = PLANT_STEP_TYPE = None
+
+
+_VOID2 = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
+
+
+def call_c(function_address: int, first_address: int, second_address: int) -> None:
+    """Call the C function `void f(void*, void*)` at `function_address` (e.g. MuJoCo's
+    `mj_step(const mjModel*, mjData*)`) with two addresses. Through ctypes in Python; as a
+    direct call in compiled code."""
+    _VOID2(function_address)(first_address, second_address)
+
+
+def double_at(address: int) -> float:
+    """The C double stored at `address` (read through ctypes in Python, a load when compiled)."""
+    return ctypes.c_double.from_address(address).value
+
+
+def pointer_at(address: int) -> int:
+    """The pointer (as an integer) stored at `address`."""
+    return ctypes.c_int64.from_address(address).value
+
+
+def int_at(address: int) -> int:
+    """The C int (32 bits) stored at `address`."""
+    return ctypes.c_int32.from_address(address).value
+
+
+if numba is not None:
+    from llvmlite import ir
+
+    _BYTE_PTR = ir.IntType(8).as_pointer()
+
+    @intrinsic
+    def _call_c(typingctx, fn, a, b):
+        def codegen(context, builder, signature, args):
+            fnty = ir.FunctionType(ir.VoidType(), [_BYTE_PTR, _BYTE_PTR])
+            target = builder.inttoptr(args[0], fnty.as_pointer())
+            builder.call(target, [builder.inttoptr(args[1], _BYTE_PTR),
+                                  builder.inttoptr(args[2], _BYTE_PTR)])
+            return context.get_dummy_value()
+
+        return types.void(types.int64, types.int64, types.int64), codegen
+
+    def _load(ir_type, numba_type):
+        @intrinsic
+        def load(typingctx, address):
+            def codegen(context, builder, signature, args):
+                return builder.load(builder.inttoptr(args[0], ir_type.as_pointer()))
+
+            return numba_type(types.int64), codegen
+
+        return load
+
+    _double_at = _load(ir.DoubleType(), types.float64)
+    _pointer_at = _load(ir.IntType(64), types.int64)
+    _int_at = _load(ir.IntType(32), types.int32)
+
+    @intrinsic
+    def _address_of(typingctx, pointer):
+        def codegen(context, builder, signature, args):
+            return builder.ptrtoint(args[0], ir.IntType(64))
+
+        return types.int64(pointer), codegen
+
+    @overload(call_c, jit_options={"cache": True})
+    def _call_c_jit(function_address, first_address, second_address):
+        return lambda function_address, first_address, second_address: _call_c(
+            function_address, first_address, second_address)
+
+    @overload(double_at, jit_options={"cache": True})
+    def _double_at_jit(address):
+        return lambda address: _double_at(address)
+
+    @overload(pointer_at, jit_options={"cache": True})
+    def _pointer_at_jit(address):
+        return lambda address: _pointer_at(address)
+
+    @overload(int_at, jit_options={"cache": True})
+    def _int_at_jit(address):
+        return lambda address: _int_at(address)
+
+    address_of = _address_of
+    """Compiled code only: a C pointer argument (of a cfunc) as an integer address."""
