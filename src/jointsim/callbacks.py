@@ -1,4 +1,4 @@
-"""MuJoCo callbacks for one run: the armature circuit, the prescribed tool, the screw law, sensors.
+"""MuJoCo callbacks for one run: the armature circuit, the prescribed tool, the screw law.
 
 MuJoCo's callbacks are process-global. `installed` is the only place that sets them: it refuses to
 install over callbacks someone else left, and it always removes its own, even on an exception.
@@ -8,12 +8,15 @@ Models must be compiled before entering it (compiling with a Python callback ins
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Callable, Iterator
 
 import mujoco
 import numpy as np
 
-from .circuit import ArmatureCircuit
+from . import mjlayout
+from .circuit import ArmatureCircuit, current_rate
+from .compiled import double_at, int_at, jit, numba, pointer_at
 from .drivetrain import dof_inertia
 from .screw import JointLaw
 from .tool import SpeedProfile
@@ -29,20 +32,34 @@ class CallbackConflict(RuntimeError):
     """Callbacks are already installed in this process (another run is in progress)."""
 
 
+class WarningLog(list):
+    """MuJoCo's warnings of a block, and `raised`, a one-element int32 array set to 1 on the
+    first one (compiled code reads it between physics steps)."""
+
+    def __init__(self):
+        super().__init__()
+        self.raised = np.zeros(1, dtype=np.int32)
+
+    def __call__(self, message: str) -> None:
+        self.append(message)
+        self.raised[0] = 1
+
+
 @contextlib.contextmanager
-def installed(**callbacks: Callable | None) -> Iterator[list[str]]:
+def installed(**callbacks: Callable | None) -> Iterator[WarningLog]:
     """Install the given MuJoCo callbacks (act_dyn, passive, sensor) for the duration of a block.
 
-    Yields the list of MuJoCo warnings raised inside the block: they are collected instead of
-    being printed and appended to MUJOCO_LOG.TXT in the working directory."""
+    A callback is a Python callable or a ctypes function pointer (a compiled one). Yields the
+    MuJoCo warnings raised inside the block: they are collected instead of being printed and
+    appended to MUJOCO_LOG.TXT in the working directory."""
     wanted = {name: fn for name, fn in callbacks.items() if fn is not None}
     busy = [name for name, (_, get) in _SETTERS.items() if get() is not None]
     if busy:
         raise CallbackConflict(f"MuJoCo callbacks already installed: {', '.join(busy)}")
-    warnings: list[str] = []
+    warnings = WarningLog()
     previous_warning = mujoco.get_mju_user_warning()
     try:
-        mujoco.set_mju_user_warning(warnings.append)
+        mujoco.set_mju_user_warning(warnings)
         for name, fn in wanted.items():
             _SETTERS[name][0](fn)
         yield warnings
@@ -69,6 +86,36 @@ def circuit_dynamics(actuator: int, circuit: ArmatureCircuit) -> Callable:
     return act_dyn
 
 
+def compiled_circuit_dynamics(actuator: int, layout: mjlayout.Layout):
+    """The compiled twin of `circuit_dynamics` (a ctypes function pointer for
+    `installed(act_dyn=...)`): it reads ctrl, act, actuator_velocity and the actuator's
+    dynprm (R, L), gainprm (k_m) and ctrlrange (v_max) through `layout`, and evaluates the same
+    `circuit.current_rate`. Compiled (and cached on disk) once per actuator and layout."""
+    return _compiled_act_dyn(actuator, layout.data_ctrl, layout.data_act,
+                             layout.data_actuator_velocity, layout.model_actuator_actadr,
+                             layout.model_actuator_dynprm, layout.model_actuator_gainprm,
+                             layout.model_actuator_ctrlrange, mujoco.mjNDYN, mujoco.mjNGAIN)
+
+
+@functools.cache
+def _compiled_act_dyn(actuator: int, ctrl: int, act: int, velocity: int, actadr: int,
+                      dynprm: int, gainprm: int, ctrlrange: int, n_dyn: int, n_gain: int):
+    def act_dyn(m: int, d: int, i: int) -> float:
+        if i != actuator:
+            return 0.0
+        adr = int_at(pointer_at(m + actadr) + 4 * i)
+        dyn = pointer_at(m + dynprm) + 8 * n_dyn * i
+        return current_rate(double_at(pointer_at(d + ctrl) + 8 * i),
+                            double_at(pointer_at(d + act) + 8 * adr),
+                            double_at(pointer_at(d + velocity) + 8 * i),
+                            double_at(dyn), double_at(dyn + 8),
+                            double_at(pointer_at(m + gainprm) + 8 * n_gain * i),
+                            double_at(pointer_at(m + ctrlrange) + 16 * i + 8))
+
+    signature = numba.types.float64(numba.types.intp, numba.types.intp, numba.types.int32)
+    return numba.cfunc(signature, cache=True)(act_dyn).ctypes
+
+
 TOOL_ARMATURE_KGM2 = 1.0e3
 """Added to the tool dof so that forces from the drivetrain barely disturb the prescribed motion."""
 
@@ -78,9 +125,11 @@ class ToolDrive:
 
     Before each physics step the tool dof gets the applied force (inertia with TOOL_ARMATURE_KGM2
     added) x (the step's mean profile acceleration + a stiff correction towards the exact angle
-    and speed). The mean acceleration makes the speed exact at every step end even across the
-    profile's acceleration jumps; the spring or screw cannot slow the tool, the source supplies
-    whatever torque it takes. The profile is sampled once on the step grid, not in the loop."""
+    and speed), `tool_force`. The mean acceleration makes the speed exact at every step end even
+    across the profile's acceleration jumps; the spring or screw cannot slow the tool, the source
+    supplies whatever torque it takes. The profile is sampled once on the step grid, not in the
+    loop: `table` rows are the angle, the speed at each step start and the step's mean
+    acceleration."""
 
     def __init__(self, model: mujoco.MjModel, joint: int, profile: SpeedProfile,
                  n_steps: int, correction_hz: float = 2000.0):
@@ -90,21 +139,30 @@ class ToolDrive:
         mujoco.mj_setConst(model, mujoco.MjData(model))  # armature is baked into constants
         self.inertia_kgm2 = dof_inertia(model, self.dof)
         h = model.opt.timestep
-        self.angle_rad, self.speed_rad_s, _ = profile.sample(np.arange(n_steps + 1) * h)
-        self.mean_accel = np.diff(self.speed_rad_s) / h
+        angle, speed, _ = profile.sample(np.arange(n_steps + 1) * h)
+        self.table = np.zeros((3, n_steps + 1))
+        self.table[0], self.table[1] = angle, speed
+        self.table[2, :-1] = np.diff(speed) / h
         self.wn = 2.0 * np.pi * correction_hz
 
     def start(self, d: mujoco.MjData) -> None:
         """Put the tool exactly on the profile's initial angle and speed."""
-        d.qpos[self.qpos] = self.angle_rad[0]
-        d.qvel[self.dof] = self.speed_rad_s[0]
+        d.qpos[self.qpos] = self.table[0, 0]
+        d.qvel[self.dof] = self.table[1, 0]
 
     def apply(self, d: mujoco.MjData, step: int) -> None:
         """Set the tool force for physics step number `step` (from t = step * timestep)."""
-        wn = self.wn
-        correction = (wn * wn * (self.angle_rad[step] - d.qpos[self.qpos])
-                      + 2.0 * wn * (self.speed_rad_s[step] - d.qvel[self.dof]))
-        d.qfrc_applied[self.dof] = self.inertia_kgm2 * (self.mean_accel[step] + correction)
+        d.qfrc_applied[self.dof] = tool_force(self.table, step, d.qpos[self.qpos],
+                                              d.qvel[self.dof], self.inertia_kgm2, self.wn)
+
+
+@jit()
+def tool_force(table: np.ndarray, step: int, angle_rad: float, speed_rad_s: float,
+               inertia_kgm2: float, wn: float) -> float:
+    """The tool force (Nm) of ToolDrive for physics step `step` from the tool's state."""
+    correction = (wn * wn * (table[0, step] - angle_rad)
+                  + 2.0 * wn * (table[1, step] - speed_rad_s))
+    return inertia_kgm2 * (table[2, step] + correction)
 
 
 def screw_law_force(dof: int, qpos: int, law: JointLaw) -> Callable:
@@ -114,23 +172,3 @@ def screw_law_force(dof: int, qpos: int, law: JointLaw) -> Callable:
         d.qfrc_passive[dof] -= float(law.torque(d.qpos[qpos]))
 
     return passive
-
-
-def bench_sensors(current_sensor: tuple[int, int], torque_sensor: tuple[int, int, float]
-                  ) -> Callable:
-    """mjcb_sensor filling the bench's <user> sensors.
-
-    current_sensor = (sensordata address, actuator activation address): the armature current (A).
-    torque_sensor = (sensordata address, tendon id, stiffness Nm/rad): the transducer torque (Nm),
-    stiffness times the tendon's twist."""
-    cur_adr, act_adr = current_sensor
-    torque_adr, tendon, stiffness = torque_sensor
-
-    def sensor(m: mujoco.MjModel, d: mujoco.MjData, stage: int) -> None:
-        if stage == mujoco.mjtStage.mjSTAGE_POS:
-            twist = d.ten_length[tendon] - m.tendon_lengthspring[tendon, 0]
-            d.sensordata[torque_adr] = stiffness * twist
-        elif stage == mujoco.mjtStage.mjSTAGE_VEL:
-            d.sensordata[cur_adr] = d.act[act_adr]
-
-    return sensor

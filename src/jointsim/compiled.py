@@ -52,9 +52,9 @@ if numba is not None:
     TABLE = types.float64[:, ::1]
     KERNEL_SIGNATURE = types.float64(ARRAY, ARRAY, ARRAY, ARRAY)
     """update(params, state, measurement, telemetry) -> voltage command (V)."""
-    PLANT_STEP_SIGNATURE = types.void(INT_ARRAY, ARRAY, TABLE, ARRAY, ARRAY, ARRAY, types.int64,
-                                      types.float64)
-    """step(ints, reals, table, qpos, qvel, act, step_index, held_voltage_V)."""
+    PLANT_STEP_SIGNATURE = types.void(INT_ARRAY, ARRAY, TABLE, ARRAY, ARRAY, ARRAY, ARRAY,
+                                      types.int64, types.float64)
+    """step(ints, reals, table, qpos, qvel, act, clock, step_index, held_voltage_V)."""
     KERNEL_TYPE = types.FunctionType(KERNEL_SIGNATURE)
     PLANT_STEP_TYPE = types.FunctionType(PLANT_STEP_SIGNATURE)
 else:  # pragma: no cover
@@ -84,6 +84,11 @@ def pointer_at(address: int) -> int:
 def int_at(address: int) -> int:
     """The C int (32 bits) stored at `address`."""
     return ctypes.c_int32.from_address(address).value
+
+
+def store_double(address: int, value: float) -> None:
+    """Store a C double at `address`."""
+    ctypes.c_double.from_address(address).value = value
 
 
 if numba is not None:
@@ -117,11 +122,12 @@ if numba is not None:
     _int_at = _load(ir.IntType(32), types.int32)
 
     @intrinsic
-    def _address_of(typingctx, pointer):
+    def _store_double(typingctx, address, value):
         def codegen(context, builder, signature, args):
-            return builder.ptrtoint(args[0], ir.IntType(64))
+            builder.store(args[1], builder.inttoptr(args[0], ir.DoubleType().as_pointer()))
+            return context.get_dummy_value()
 
-        return types.int64(pointer), codegen
+        return types.void(types.int64, types.float64), codegen
 
     @overload(call_c, jit_options={"cache": True})
     def _call_c_jit(function_address, first_address, second_address):
@@ -140,5 +146,6 @@ if numba is not None:
     def _int_at_jit(address):
         return lambda address: _int_at(address)
 
-    address_of = _address_of
-    """Compiled code only: a C pointer argument (of a cfunc) as an integer address."""
+    @overload(store_double, jit_options={"cache": True})
+    def _store_double_jit(address, value):
+        return lambda address, value: _store_double(address, value)

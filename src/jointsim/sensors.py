@@ -1,7 +1,8 @@
 """The bench's sensors as a controller sees them: sampled, noisy and quantised.
 
 Noise is Gaussian with a standard deviation per channel, drawn from one seeded generator in a
-fixed order, so the same seed gives the same measurements bit for bit.
+fixed order (four numbers a sample), so the same seed gives the same measurements bit for bit;
+the simulation draws a run's numbers in one block (`SensorModel.draws`), the same sequence.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .compiled import jit
 from .params import param
 
 
@@ -39,32 +41,55 @@ class SensorSettings:
     current_lsb_A: float = param(0.0, unit="A", lo=0.0, hi=10.0, doc="current ADC step")
 
 
-def _quantise(value: float, step: float) -> float:
-    return value if step <= 0.0 else step * round(value / step)
-
-
 class SensorModel:
-    """Turns the true sampled signals into a Measurement (noise, then quantisation)."""
+    """Turns the true sampled signals into a Measurement (noise, then quantisation).
+
+    `form` holds the settings as compiled code reads them: [noise on, std of current, angle,
+    speed, torque, current step, angle step, torque step] (a step of 0: not quantised)."""
 
     def __init__(self, settings: SensorSettings, rng: np.random.Generator):
         self.settings = settings
         self.rng = rng
         s = settings
-        self._std = np.array([s.current_noise_A, s.angle_noise_rad, s.speed_noise_rad_s,
-                              s.torque_noise_Nm]) if s.noise else None
         counts = s.encoder_counts_per_rev
-        self._angle_step = 2.0 * np.pi / counts if counts else 0.0
+        self.form = np.array([float(s.noise), s.current_noise_A, s.angle_noise_rad,
+                              s.speed_noise_rad_s, s.torque_noise_Nm, s.current_lsb_A,
+                              2.0 * np.pi / counts if counts else 0.0, s.torque_lsb_Nm])
+
+    def draws(self, n_samples: int) -> np.ndarray:
+        """The noise draws of the next `n_samples` samples ((n, 4), zeros without noise): the
+        same numbers, in the same order, as n calls of `measure`."""
+        if not self.settings.noise:
+            return np.zeros((n_samples, 4))
+        return self.rng.standard_normal((n_samples, 4))
 
     def measure(self, time_s: float, current_A: float, motor_angle_rad: float,
                 motor_speed_rad_s: float, spring_torque_Nm: float) -> Measurement:
-        values = np.array([current_A, motor_angle_rad, motor_speed_rad_s, spring_torque_Nm])
-        if self._std is not None:
-            values = values + self._std * self.rng.standard_normal(4)
-        s = self.settings
-        return Measurement(
-            time_s=time_s,
-            current_A=_quantise(float(values[0]), s.current_lsb_A),
-            motor_angle_rad=_quantise(float(values[1]), self._angle_step),
-            motor_speed_rad_s=float(values[2]),
-            spring_torque_Nm=_quantise(float(values[3]), s.torque_lsb_Nm),
-        )
+        out = np.zeros(5)
+        sensor_reading(self.form, self.draws(1)[0], time_s, current_A, motor_angle_rad,
+                       motor_speed_rad_s, spring_torque_Nm, out)
+        return Measurement(*out.tolist())
+
+
+@jit()
+def _quantise(value: float, step: float) -> float:
+    return value if step <= 0.0 else step * np.rint(value / step)
+
+
+@jit()
+def sensor_reading(form: np.ndarray, draws: np.ndarray, time_s: float, current_A: float,
+                   motor_angle_rad: float, motor_speed_rad_s: float, spring_torque_Nm: float,
+                   out: np.ndarray) -> None:
+    """What the controller measures, into `out` in the order of the Measurement fields:
+    the true values plus std x `draws` (4 standard normal numbers), then quantised."""
+    current, angle, speed, torque = current_A, motor_angle_rad, motor_speed_rad_s, spring_torque_Nm
+    if form[0] != 0.0:
+        current = current + form[1] * draws[0]
+        angle = angle + form[2] * draws[1]
+        speed = speed + form[3] * draws[2]
+        torque = torque + form[4] * draws[3]
+    out[0] = time_s
+    out[1] = _quantise(current, form[5])
+    out[2] = _quantise(angle, form[6])
+    out[3] = speed
+    out[4] = _quantise(torque, form[7])

@@ -4,12 +4,31 @@ At each control instant the sensors are read (noise and quantisation added), the
 computes a voltage and the drive holds it (zero-order hold) from that instant, or from the next
 one with a one-sample computation delay. Physics signals are recorded at every step.
 A run that diverges, fails or is interrupted returns the trace it has so far, marked as such.
+
+One loop, written once (`run_samples`): numba compiles it when the controller has a compiled
+kernel (`Controller.kernel()`), and it runs as plain Python otherwise (a user's Python
+controller, or numba disabled), with the same arithmetic in the same order. The compiled loop
+runs whole chunks of control samples without returning to Python; between chunks Python streams
+the new trace to the listener and can be interrupted (Ctrl-C keeps the partial trace).
+
+The plant is a function of the loop. The loop keeps the plant's state in four float arrays,
+`qpos`, `qvel`, `act` and `clock` (time in s, one element), in MuJoCo's coordinates; it reads
+the sensors from them (motor angle and speed, armature current, the transducer tendon's
+twist), records them at every physics step, and advances the plant one physics step at a time
+by calling
+
+    step(ints, reals, table, qpos, qvel, act, clock, step_index, held_voltage_V)
+
+(`compiled.PLANT_STEP_SIGNATURE`): it must advance all four arrays in place by one time step
+from step number `step_index` with the drive holding `held_voltage_V` (raw: the circuit clamps
+it). `ints`, `reals` and `table` are the plant's own constants. `mujoco_step` is the MuJoCo plant:
+its arrays are views of the MjData, and it calls the C `mj_step` directly.
 """
 
 from __future__ import annotations
 
-import collections
 import copy
+import ctypes
 import math
 import time
 from collections.abc import Callable
@@ -18,15 +37,17 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from . import callbacks
-from .circuit import ArmatureCircuit
+from . import callbacks, compiled, mjlayout
+from .circuit import ArmatureCircuit, clamp_voltage
+from .compiled import call_c, jit, store_double
 from .controllers import Controller
+from .controllers.base import ControllerKernel
 from .drivetrain import INTEGRATORS, Drivetrain, tendon_coefficients
 from .errors import ScenarioError
 from .linearise import preload_state
 from .params import param
 from .screw import JointLaw, ideal_torque
-from .sensors import SensorModel
+from .sensors import Measurement, SensorModel, sensor_reading
 from .tool import SpeedProfile
 from .trace import Trace
 
@@ -72,40 +93,65 @@ class Bench:
     run: RunSettings
 
 
+
 class _Recorder:
-    """Preallocated buffers for the physics-step and control-sample signals."""
+    """Preallocated tables of the physics-step and control-sample signals, filled by the loop.
 
-    def __init__(self, n_samples: int, substeps: int, nq: int, nv: int, telemetry: tuple):
-        n_fine = n_samples * substeps + 1
-        self.qpos = np.zeros((n_fine, nq))
-        self.qvel = np.zeros((n_fine, nv))
-        self.time = np.zeros(n_fine)
-        self.current = np.zeros(n_fine)
-        self.voltage = np.zeros(n_fine)
-        self.n_fine = 0
-        self.measured = np.zeros((n_samples, 5))
-        self.command = np.zeros(n_samples)
-        self.telemetry = {key: np.zeros(n_samples) for key in telemetry}
-        self.n_control = 0
+    fine: one row per physics step, [time, current, voltage, qpos..., qvel...];
+    control: one row per sample, [measurement (5), voltage command, telemetry...];
+    counters: [next sample, next physics step, fine rows, control rows, saturation count,
+    saturation history length, its next slot]; held: the voltage in the drive."""
 
-    def step(self, d: mujoco.MjData, current_adr: int, voltage: float) -> None:
-        k = self.n_fine
-        self.qpos[k] = d.qpos
-        self.qvel[k] = d.qvel
-        self.time[k] = d.time
-        self.current[k] = d.act[current_adr]
-        self.voltage[k] = voltage
-        self.n_fine = k + 1
+    def __init__(self, n_samples: int, substeps: int, nq: int, nv: int, telemetry: tuple,
+                 window: int):
+        self.fine = np.zeros((n_samples * substeps + 1, 3 + nq + nv))
+        self.control = np.zeros((n_samples, 6 + len(telemetry)))
+        self.telemetry_keys = telemetry
+        self.nq = nq
+        self.counters = np.zeros(7, dtype=np.int64)
+        self.held = np.zeros(1)
+        self.saturated = np.zeros(max(window, 1))
+        self.info = np.zeros(3)
 
-    def sample(self, measurement, command: float, telemetry: dict[str, float]) -> None:
-        k = self.n_control
-        m = measurement
-        self.measured[k] = (m.time_s, m.current_A, m.motor_angle_rad, m.motor_speed_rad_s,
-                            m.spring_torque_Nm)
-        self.command[k] = command
-        for key, series in self.telemetry.items():
-            series[k] = telemetry[key]
-        self.n_control = k + 1
+    @property
+    def n_fine(self) -> int:
+        return int(self.counters[2])
+
+    @property
+    def n_control(self) -> int:
+        return int(self.counters[3])
+
+    @property
+    def time(self) -> np.ndarray:
+        return self.fine[:, 0]
+
+    @property
+    def current(self) -> np.ndarray:
+        return self.fine[:, 1]
+
+    @property
+    def voltage(self) -> np.ndarray:
+        return self.fine[:, 2]
+
+    @property
+    def qpos(self) -> np.ndarray:
+        return self.fine[:, 3:3 + self.nq]
+
+    @property
+    def qvel(self) -> np.ndarray:
+        return self.fine[:, 3 + self.nq:]
+
+    @property
+    def measured(self) -> np.ndarray:
+        return self.control[:, :5]
+
+    @property
+    def command(self) -> np.ndarray:
+        return self.control[:, 5]
+
+    @property
+    def telemetry(self) -> dict[str, np.ndarray]:
+        return {key: self.control[:, 6 + j] for j, key in enumerate(self.telemetry_keys)}
 
 
 def initial_state(bench: Bench, d: mujoco.MjData) -> float:
@@ -124,6 +170,163 @@ def initial_state(bench: Bench, d: mujoco.MjData) -> float:
 Listener = Callable[[Trace], None]
 """Called during a run with each new chunk of trace (a Trace of only the new steps/samples)."""
 
+RUNNING, COMPLETED, UNSTABLE, BEYOND_BOUND, SATURATED = 0, 1, 2, 3, 4
+"""What `run_samples` returns: the chunk is done (more to come), or the run ended so."""
+
+# run_samples' `setup` integers and reals.
+_SUBSTEPS, _DELAY, _N_SAMPLES, _ROTOR_QPOS, _ROTOR_DOF, _CURRENT, _WINDOW = range(7)
+_SPRING_K, _V_MAX, _BOUND, _TRANSDUCER_K, _TRANSDUCER_LENGTH0, _SATURATED_SHARE = range(6)
+SATURATED_SHARE = 0.75
+"""A saturated limit cycle: the voltage command at or beyond the limit in at least this share of
+the last `limit_cycle_window_s` (a limit cycle swings from one limit to the other, so it is
+saturated most, not all, of the time)."""
+COMPILED_CHUNK_SAMPLES = 2000
+"""Samples per compiled chunk without a listener: how often Python can see a Ctrl-C."""
+
+
+@jit(compiled.PLANT_STEP_SIGNATURE)
+def mujoco_step(ints: np.ndarray, reals: np.ndarray, table: np.ndarray, qpos: np.ndarray,
+                qvel: np.ndarray, act: np.ndarray, clock: np.ndarray, step: int,
+                held_V: float) -> None:
+    """The MuJoCo plant: the drive's voltage into ctrl, the tool drive's force into
+    qfrc_applied (`callbacks.tool_force`), then `mj_step`. ints = [mj_step address, mjModel
+    address, mjData address, address of the motor's ctrl, of the tool's qfrc_applied, tool
+    qpos index, tool dof]; reals = [tool inertia kg m^2, correction rad/s]; table = ToolDrive's.
+    qpos, qvel, act and clock are views of the mjData that mj_step advances."""
+    store_double(ints[3], held_V)
+    store_double(ints[4], callbacks.tool_force(table, step, qpos[ints[5]], qvel[ints[6]],
+                                               reals[0], reals[1]))
+    call_c(ints[0], ints[1], ints[2])
+
+
+@jit()
+def _record_step(fine: np.ndarray, row: int, clock: np.ndarray, current: float, voltage: float,
+                 qpos: np.ndarray, qvel: np.ndarray) -> None:
+    fine[row, 0], fine[row, 1], fine[row, 2] = clock[0], current, voltage
+    nq = qpos.shape[0]
+    fine[row, 3:3 + nq] = qpos
+    fine[row, 3 + nq:] = qvel
+
+
+@jit()
+def _torque_error(spring_coef: np.ndarray, qpos: np.ndarray, spring_k: float,
+                  ideal_Nm: float) -> float:
+    return spring_coef @ qpos * spring_k - ideal_Nm
+
+
+def run_samples(update, controller_params: np.ndarray, controller_state: np.ndarray,
+                plant_step, plant_ints: np.ndarray, plant_reals: np.ndarray,
+                plant_table: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, act: np.ndarray,
+                clock: np.ndarray, setup: np.ndarray, reals: np.ndarray, sensor_form: np.ndarray,
+                draws: np.ndarray, ideal_Nm: np.ndarray, spring_coef: np.ndarray,
+                transducer_qpos: np.ndarray, transducer_coef: np.ndarray, fine: np.ndarray,
+                control: np.ndarray, telemetry: np.ndarray, counters: np.ndarray,
+                held: np.ndarray, saturated: np.ndarray, warned: np.ndarray,
+                bad_accel: np.ndarray, info: np.ndarray, stop: int) -> int:
+    """Run control samples from counters[0] up to `stop`; the state of the run lives in the
+    arrays (see _Recorder), so that consecutive calls continue it. Returns RUNNING when `stop`
+    is reached before the end, else how the run ended (info: [time s, torque error Nm,
+    saturated samples]). Divergence is checked once per control period, after its steps."""
+    substeps, delay, n_samples = setup[_SUBSTEPS], setup[_DELAY], setup[_N_SAMPLES]
+    window = setup[_WINDOW]
+    v_max = reals[_V_MAX]
+    measurement = np.zeros(5)
+    status = RUNNING
+    for sample in range(counters[0], stop):
+        twist = 0.0
+        for j in range(transducer_qpos.shape[0]):
+            twist += transducer_coef[j] * qpos[transducer_qpos[j]]
+        sensor_reading(sensor_form, draws[sample], clock[0], act[setup[_CURRENT]],
+                       qpos[setup[_ROTOR_QPOS]], qvel[setup[_ROTOR_DOF]],
+                       reals[_TRANSDUCER_K] * (twist - reals[_TRANSDUCER_LENGTH0]), measurement)
+        command = update(controller_params, controller_state, measurement, telemetry)
+        if delay == 0:
+            held[0] = command
+        row = control[sample]
+        row[:5] = measurement
+        row[5] = command
+        row[6:] = telemetry
+        counters[3] = sample + 1
+        applied = clamp_voltage(held[0], v_max)
+        for _ in range(substeps):
+            _record_step(fine, counters[2], clock, act[setup[_CURRENT]], applied, qpos, qvel)
+            counters[2] += 1
+            plant_step(plant_ints, plant_reals, plant_table, qpos, qvel, act, clock,
+                       counters[1], held[0])
+            counters[1] += 1
+        held[0] = command
+        counters[0] = sample + 1
+        error = _torque_error(spring_coef, qpos, reals[_SPRING_K], ideal_Nm[sample + 1])
+        info[0], info[1] = clock[0], error
+        if warned[0] != 0 or bad_accel[0] > 0 or not math.isfinite(error) \
+                or not np.all(np.isfinite(act)):
+            status = UNSTABLE
+        elif abs(error) > reals[_BOUND]:
+            status = BEYOND_BOUND
+        elif window > 0:
+            status = _watch_saturation(saturated, counters, window, abs(command) >= v_max,
+                                       reals[_SATURATED_SHARE], info)
+        if status != RUNNING:
+            break
+    if status == RUNNING and counters[0] == n_samples:
+        status = COMPLETED
+    if status != RUNNING:
+        _record_step(fine, counters[2], clock, act[setup[_CURRENT]],
+                     clamp_voltage(held[0], v_max), qpos, qvel)
+        counters[2] += 1
+    return status
+
+
+@jit()
+def _watch_saturation(history: np.ndarray, counters: np.ndarray, window: int, saturated: bool,
+                      share: float, info: np.ndarray) -> int:
+    """Push this sample into the ring of the last `window` samples; SATURATED when at least
+    `share` of a full window is saturated."""
+    if counters[5] == window:
+        counters[4] -= int(history[counters[6]])
+    history[counters[6]] = 1.0 if saturated else 0.0
+    counters[6] = (counters[6] + 1) % window
+    counters[5] = min(counters[5] + 1, window)
+    counters[4] += 1 if saturated else 0
+    info[2] = counters[4]
+    if counters[5] == window and counters[4] >= share * window:
+        return SATURATED
+    return RUNNING
+
+
+if compiled.ENABLED:
+    _A, _I, _T = compiled.ARRAY, compiled.INT_ARRAY, compiled.TABLE
+    _I32 = compiled.types.int32[::1]
+    _compiled_run_samples = compiled.numba.njit(compiled.types.int64(
+        compiled.KERNEL_TYPE, _A, _A, compiled.PLANT_STEP_TYPE, _I, _A, _T, _A, _A, _A, _A,
+        _I, _A, _A, _T, _A, _A, _I, _A, _T, _T, _A, _I, _A, _A, _I32, _I32, _A,
+        compiled.types.int64), cache=True)(run_samples)
+else:  # pragma: no cover - exercised with NUMBA_DISABLE_JIT=1
+    _compiled_run_samples = None
+
+
+def python_update(controller: Controller) -> Callable:
+    """A plain-Python controller in the kernel calling convention, for the Python loop."""
+    keys = controller.telemetry_keys
+
+    def update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
+               telemetry: np.ndarray) -> float:
+        command = controller.update(Measurement(*measurement.tolist()))
+        telemetry[:] = [controller.telemetry[key] for key in keys]
+        return command
+
+    return update
+
+
+def _engine(controller: Controller) -> tuple[Callable, Callable, ControllerKernel]:
+    """(loop, plant step, kernel): compiled with a compiled kernel, else the Python loop."""
+    kernel = controller.kernel()
+    if kernel is not None and compiled.ENABLED:
+        return _compiled_run_samples, mujoco_step, kernel
+    if kernel is None:
+        kernel = ControllerKernel(python_update(controller), np.zeros(0), np.zeros(0))
+    return run_samples, mujoco_step, kernel
+
 
 def simulate(bench: Bench, listener: Listener | None = None,
              chunk_samples: int = 200) -> Trace:
@@ -135,6 +338,8 @@ def simulate(bench: Bench, listener: Listener | None = None,
     model = copy.deepcopy(train.model)
     model.opt.timestep = run.timestep_s
     model.opt.integrator = INTEGRATORS[run.integrator]
+    # The loop reads the sensors from the state itself: MuJoCo's sensor stage never runs.
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
     substeps = run.substeps()
     n_samples = math.ceil(bench.profile.duration_s / (substeps * run.timestep_s) - 1e-9)
     plant = train.parameters()
@@ -143,50 +348,52 @@ def simulate(bench: Bench, listener: Listener | None = None,
     drive = callbacks.ToolDrive(model, train.tool_joint, bench.profile, n_samples * substeps)
     spring_coef = tendon_coefficients(model, train.spring_tendon)  # hinges: dof = qpos
     k_s = plant.spring_stiffness_Nm_per_rad
-    ideal_at_samples = _ideal_torque_at(bench, n_samples * substeps, substeps)
+    window = round(run.limit_cycle_window_s * run.control_rate_Hz)
     d = mujoco.MjData(model)
-    held = initial_state(bench, d)
+    layout = mjlayout.derive(model)
+    rec = _Recorder(n_samples, substeps, model.nq, model.nv, bench.controller.telemetry_keys,
+                    window)
+    rec.held[0] = initial_state(bench, d)
     drive.start(d)
     bench.controller.reset()
-    rec = _Recorder(n_samples, substeps, model.nq, model.nv, bench.controller.telemetry_keys)
+    loop, plant_step, kernel = _engine(bench.controller)
+    motor = train.motor_actuator
+    plant_ints = np.array([mjlayout.function_address("mj_step"), model._address, d._address,
+                           d.ctrl[motor:].ctypes.data, d.qfrc_applied[drive.dof:].ctypes.data,
+                           drive.qpos, drive.dof], dtype=np.int64)
+    plant_reals = np.array([drive.inertia_kgm2, drive.wn])
+    clock = mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double)
+    bad_accel = mjlayout.scalar_view(
+        d._address + layout.warning_number
+        + layout.warning_stride * int(mujoco.mjtWarning.mjWARN_BADQACC), ctypes.c_int32)
+    sensors = _sensor_sources(train, model)
+    setup = np.array([substeps, run.delay_samples, n_samples, sensors["rotor_qpos"],
+                      sensors["rotor_dof"], train.current_act, window], dtype=np.int64)
+    reals = np.array([k_s, plant.voltage_limit_V, run.divergence_error_Nm,
+                      train.transducer_stiffness_Nm_per_rad, sensors["length0"],
+                      SATURATED_SHARE])
+    draws = bench.sensors.draws(n_samples)
+    ideal_at_samples = _ideal_torque_at(bench, n_samples * substeps, substeps)
+    telemetry = np.zeros(len(bench.controller.telemetry_keys))
+    controller_state = kernel.initial_state.copy()
     status, message = "completed", ""
-    motor, current_adr = train.motor_actuator, train.current_act
-    sensor_adr = train.sensor_adr
-    saturation = _SaturationWatch(plant.voltage_limit_V,
-                                  round(run.limit_cycle_window_s * run.control_rate_Hz))
+    chunk = chunk_samples if listener is not None else COMPILED_CHUNK_SAMPLES
     wall_start = time.perf_counter()
-    with callbacks.installed(
-        act_dyn=callbacks.circuit_dynamics(motor, circuit),
-        sensor=callbacks.bench_sensors((sensor_adr["current"], current_adr),
-                                       (sensor_adr["spring_torque"], train.transducer_tendon,
-                                        train.transducer_stiffness_Nm_per_rad)),
-    ) as warnings:
+    with callbacks.installed(act_dyn=_circuit_callback(motor, circuit, layout)) as warnings:
         try:
-            step = sent = 0
-            for sample in range(n_samples):
-                measurement = _measure(bench, model, d)
-                command = bench.controller.update(measurement)
-                if run.delay_samples == 0:
-                    held = command
-                d.ctrl[motor] = held
-                rec.sample(measurement, command, bench.controller.telemetry)
-                applied = circuit.clamp(held)
-                for _ in range(substeps):
-                    rec.step(d, current_adr, applied)
-                    drive.apply(d, step)
-                    mujoco.mj_step(model, d)
-                    step += 1
-                held = command
-                status, message = _check_health(d, spring_coef @ d.qpos * k_s
-                                                - ideal_at_samples[sample + 1],
-                                                run.divergence_error_Nm, warnings)
-                if status == "completed":
-                    status, message = saturation.check(command, d.time)
-                if status != "completed":
-                    break
-                if listener is not None and (sample + 1) % chunk_samples == 0:
+            ended, sent = RUNNING, 0
+            while ended == RUNNING:
+                ended = loop(kernel.update, kernel.params, controller_state, plant_step,
+                             plant_ints, plant_reals, drive.table, d.qpos, d.qvel, d.act, clock,
+                             setup, reals, bench.sensors.form, draws, ideal_at_samples,
+                             spring_coef, sensors["transducer_qpos"],
+                             sensors["transducer_coef"], rec.fine, rec.control, telemetry,
+                             rec.counters, rec.held, rec.saturated, warnings.raised, bad_accel,
+                             rec.info, min(n_samples, rec.counters[0] + chunk))
+                if ended == RUNNING and listener is not None:
                     sent = _send_chunk(listener, bench, rec, spring_coef, k_s, sent)
-            rec.step(d, current_adr, circuit.clamp(held))
+            status, message = _ending(ended, rec.info, warnings, run, plant.voltage_limit_V,
+                                      window)
         except KeyboardInterrupt:
             status, message = "interrupted", "interrupted by the user"
         except Exception as exc:  # noqa: BLE001 - any failure keeps the partial trace
@@ -196,6 +403,49 @@ def simulate(bench: Bench, listener: Listener | None = None,
     trace = _build_trace(bench, rec, spring_coef, k_s, status, message)
     trace.extra["wall_time_s"] = time.perf_counter() - wall_start
     return trace
+
+
+def _circuit_callback(actuator: int, circuit: ArmatureCircuit, layout: mjlayout.Layout):
+    """The compiled circuit callback, or its Python twin when nothing is compiled."""
+    if compiled.ENABLED:
+        return callbacks.compiled_circuit_dynamics(actuator, layout)
+    return callbacks.circuit_dynamics(actuator, circuit)
+
+
+def _sensor_sources(train: Drivetrain, model: mujoco.MjModel) -> dict:
+    """Where the loop reads each sensor in the state: the joint of `motor_angle` and
+    `motor_speed`, and the transducer tendon's joints, coefficients (in MuJoCo's order, so the
+    sum is the tendon length bit for bit) and rest length."""
+    adr = train.sensor_adr
+    sensor_of = {int(model.sensor_adr[s]): s for s in range(model.nsensor)}
+    angle_joint = int(model.sensor_objid[sensor_of[adr["motor_angle"]]])
+    speed_joint = int(model.sensor_objid[sensor_of[adr["motor_speed"]]])
+    tendon = train.transducer_tendon
+    wraps = range(int(model.tendon_adr[tendon]),
+                  int(model.tendon_adr[tendon] + model.tendon_num[tendon]))
+    return {"rotor_qpos": int(model.jnt_qposadr[angle_joint]),
+            "rotor_dof": int(model.jnt_dofadr[speed_joint]),
+            "transducer_qpos": np.array([model.jnt_qposadr[model.wrap_objid[w]] for w in wraps],
+                                        dtype=np.int64),
+            "transducer_coef": np.array([model.wrap_prm[w] for w in wraps]),
+            "length0": float(model.tendon_lengthspring[tendon, 0])}
+
+
+def _ending(ended: int, info: np.ndarray, warnings: list[str], run: RunSettings,
+            limit_V: float, window: int) -> tuple[str, str]:
+    """The run's status and message from how `run_samples` ended."""
+    at = f"t = {info[0]:.6f} s"
+    if ended == UNSTABLE:
+        said = f" (MuJoCo: {warnings[0].strip()})" if warnings else ""
+        return "diverged", f"unstable physics at {at}{said}"
+    if ended == BEYOND_BOUND:
+        return "diverged", (f"torque error {info[1]:.1f} Nm beyond the divergence bound "
+                            f"{run.divergence_error_Nm:g} Nm at {at}")
+    if ended == SATURATED:
+        return "diverged", (f"saturated limit cycle: the voltage command was at the "
+                            f"{limit_V:g} V limit in {int(info[2])} of the last {window} "
+                            f"samples up to {at}")
+    return "completed", ""
 
 
 def _send_chunk(listener: Listener, bench: Bench, rec: _Recorder, spring_coef: np.ndarray,
@@ -212,60 +462,6 @@ def _ideal_torque_at(bench: Bench, n_steps: int, substeps: int) -> np.ndarray:
     times = np.arange(0, n_steps + 1, substeps) * bench.run.timestep_s
     angle, _, accel = bench.profile.sample(times)
     return ideal_torque(bench.law, bench.screw_inertia_kgm2, angle, accel)
-
-
-def _measure(bench: Bench, model: mujoco.MjModel, d: mujoco.MjData):
-    """Evaluate the sensors at the current instant and pass them through the sensor model.
-
-    Sensors are disabled while stepping (nothing reads them there) and enabled only here."""
-    flags = model.opt.disableflags
-    model.opt.disableflags = flags & ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-    mujoco.mj_forward(model, d)
-    model.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-    adr, data = bench.drivetrain.sensor_adr, d.sensordata
-    return bench.sensors.measure(d.time, data[adr["current"]], data[adr["motor_angle"]],
-                                 data[adr["motor_speed"]], data[adr["spring_torque"]])
-
-
-class _SaturationWatch:
-    """Flags a saturated limit cycle: the voltage command at or beyond the limit in at least
-    SATURATED_SHARE of the last `window` control samples (a limit cycle swings from one limit to
-    the other, so it is saturated most, not all, of the time)."""
-
-    SATURATED_SHARE = 0.75
-
-    def __init__(self, limit_V: float, window: int):
-        self.limit_V, self.window = limit_V, window
-        self.history = collections.deque(maxlen=max(window, 1))
-        self.count = 0
-
-    def check(self, command_V: float, time_s: float) -> tuple[str, str]:
-        if not self.window:
-            return "completed", ""
-        if len(self.history) == self.window:
-            self.count -= self.history[0]
-        saturated = abs(command_V) >= self.limit_V
-        self.history.append(saturated)
-        self.count += saturated
-        if len(self.history) == self.window and self.count >= self.SATURATED_SHARE * self.window:
-            return "diverged", (f"saturated limit cycle: the voltage command was at the "
-                                f"{self.limit_V:g} V limit in {self.count} of the last "
-                                f"{self.window} samples up to t = {time_s:.6f} s")
-        return "completed", ""
-
-
-def _check_health(d: mujoco.MjData, torque_error_Nm: float, bound_Nm: float,
-                  warnings: list[str]) -> tuple[str, str]:
-    """Divergence: a MuJoCo instability warning, a non-finite state or a torque error beyond
-    the bound."""
-    if warnings or d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or \
-            not math.isfinite(torque_error_Nm) or not np.all(np.isfinite(d.act)):
-        said = f" (MuJoCo: {warnings[0].strip()})" if warnings else ""
-        return "diverged", f"unstable physics at t = {d.time:.6f} s{said}"
-    if abs(torque_error_Nm) > bound_Nm:
-        return "diverged", (f"torque error {torque_error_Nm:.1f} Nm beyond the divergence bound "
-                            f"{bound_Nm:g} Nm at t = {d.time:.6f} s")
-    return "completed", ""
 
 
 def _build_trace(bench: Bench, rec: _Recorder, spring_coef: np.ndarray, k_s: float,

@@ -107,7 +107,8 @@ class KernelController(Controller):
         self.state = np.zeros(0)
 
     def kernel(self) -> ControllerKernel | None:
-        return self._kernel
+        """The kernel, unless a subclass replaced `update` in Python: then that update runs."""
+        return self._kernel if type(self).update is KernelController.update else None
 
     def reset(self) -> None:
         self.state = self._kernel.initial_state.copy()
