@@ -5,6 +5,7 @@ refusal of drivetrains that are not linear.
 The SPEC numbers are written out here on purpose: the tests must not read them from the code.
 """
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -12,12 +13,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from jointsim import cli
+from jointsim import cli, compiled
 from jointsim.drivetrain import load_drivetrain
-from jointsim.exact import discretise
+from jointsim.exact import discretise, exact_plant, exact_step
 from jointsim.linearise import AffineBench, linearity
 from jointsim.runs import run_scenario
-from jointsim.scenario import MODELS_DIR, load_scenario
+from jointsim.scenario import MODELS_DIR, build_bench, load_scenario
+from jointsim.simulation import run_plant
 from jointsim.tool import SpeedProfile
 
 R, L, K_M, J_M, B_M, K_S, V_MAX = 0.5, 2.0e-3, 1.0, 1.2e-3, 1.0e-3, 750.0, 300.0
@@ -95,8 +97,18 @@ def spec_rhs(profile):
     return rhs
 
 
+def plain_python_run(scenario):
+    """The same run with the exact step and the loop as plain Python (numba's Python form; the
+    controller without its kernel), as with NUMBA_DISABLE_JIT=1."""
+    bench = build_bench(scenario)
+    bench.controller.kernel = lambda: None
+    plant = dataclasses.replace(exact_plant(bench), step=compiled.python_of(exact_step))
+    return run_plant(bench, plant)
+
+
 def test_exact_engine_matches_solve_ivp_on_the_spec_equations():
-    result = run_scenario(load_scenario(overrides=OPEN_LOOP))
+    scenario = load_scenario(overrides=OPEN_LOOP)
+    result = run_scenario(scenario)
     trace, profile = result.trace, result.bench.profile
     assert trace.status == "completed", trace.message
     t = trace.fine["time_s"]
@@ -111,15 +123,17 @@ def test_exact_engine_matches_solve_ivp_on_the_spec_equations():
         x = sol.y[:, -1]
     spring = K_S * (reference[:, 1] - profile.sample(t)[0])
     current = np.abs(reference[:, 0]).max()
-    # far tighter than MuJoCo's RK4 (1e-6 relative in current, 1e-4 Nm): only rounding is left
-    assert np.abs(trace.fine["current_A"] - reference[:, 0]).max() < 1e-9 * current
-    assert np.abs(trace.fine["motor_angle_rad"] - reference[:, 1]).max() < 1e-10
-    assert np.abs(trace.fine["motor_speed_rad_s"] - reference[:, 2]).max() < 1e-7
-    assert np.abs(trace.fine["spring_torque_Nm"] - spring).max() < 1e-7
-    assert np.abs(trace.fine["tool_angle_rad"] - profile.sample(t)[0]).max() < 1e-12
     # the run exercised the circuit, the spring and the voltage clamp
     assert current > 100.0 and np.abs(spring).max() > 30.0
-    assert np.abs(trace.fine["voltage_V"]).max() == V_MAX
+    for run in (trace, plain_python_run(scenario)):
+        fine = run.fine
+        # far tighter than MuJoCo's RK4 (1e-6 relative in current, 1e-4 Nm): only rounding
+        assert np.abs(fine["current_A"] - reference[:, 0]).max() < 1e-9 * current
+        assert np.abs(fine["motor_angle_rad"] - reference[:, 1]).max() < 1e-10
+        assert np.abs(fine["motor_speed_rad_s"] - reference[:, 2]).max() < 1e-7
+        assert np.abs(fine["spring_torque_Nm"] - spring).max() < 1e-7
+        assert np.abs(fine["tool_angle_rad"] - profile.sample(t)[0]).max() < 1e-12
+        assert np.abs(fine["voltage_V"]).max() == V_MAX
 
 
 # --- drivetrains that are not linear are named and refused -----------------------------------

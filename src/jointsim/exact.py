@@ -15,36 +15,26 @@ engine is exact for the profile (the MuJoCo engine's tool drive applies the step
 acceleration there instead). What is left is rounding. The voltage clamp is exact too: the applied
 voltage is clamped before it is held.
 
-Sensors (the same seeded noise draws in the same order), controller, delay, health checks and the
-Trace are the MuJoCo engine's (simulation.py). A drivetrain that is not linear
-(`linearise.linearity`) is refused.
+The step is a plant of simulation.py's loop (`exact_step`, compiled with it), so sensors (the same
+seeded noise draws in the same order), controller, delay, health checks and the Trace are the
+MuJoCo engine's. A drivetrain that is not linear (`linearise.linearity`) is refused.
 """
 
 from __future__ import annotations
 
-import time
+import contextlib
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-import scipy.linalg
 
-from .circuit import ArmatureCircuit
-from .drivetrain import Drivetrain, tendon_coefficients
+from . import callbacks, compiled
+from .circuit import clamp_voltage
+from .compiled import jit
+from .drivetrain import Drivetrain
 from .errors import ModelError
 from .linearise import AffineBench, linearity
-from .simulation import (
-    Bench,
-    Listener,
-    _build_trace,
-    _ideal_torque_at,
-    _Recorder,
-    _SaturationWatch,
-    _send_chunk,
-    check_divergence,
-    initial_state,
-    n_control_samples,
-)
+from .simulation import Bench, Listener, Plant, initial_state, n_control_samples, run_plant
 from .tool import SpeedProfile
 from .trace import Trace
 
@@ -74,7 +64,7 @@ def _augmented(bench: AffineBench) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class ExactPlant:
+class Discretised:
     """The exactly discretised bench over n_steps physics steps of `timestep_s`.
 
     x[k+1] = phi @ x[k] + gamma * v[k] + forcing[k]; x = [bench qpos, bench qvel, current];
@@ -87,6 +77,46 @@ class ExactPlant:
     tool_speed_rad_s: np.ndarray
     bench_dofs: np.ndarray
     timestep_s: float
+
+
+TAYLOR_TERMS = 20
+"""Terms of the Taylor series of exp(X) for ||X||_1 <= 1/2: the remainder is below 1e-25."""
+
+
+@jit()
+def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    n = a.shape[0]
+    out = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            aik = a[i, k]
+            for j in range(n):
+                out[i, j] += aik * b[k, j]
+    return out
+
+
+@jit()
+def expm(matrix: np.ndarray) -> np.ndarray:
+    """exp(matrix) by scaling and squaring of its Taylor series, in plain loops: the models are
+    small (a few states), and scipy's expm, whose BLAS calls start threads, takes milliseconds a
+    call on a loaded machine."""
+    n = matrix.shape[0]
+    norm = 0.0
+    for j in range(n):
+        norm = max(norm, np.sum(np.abs(matrix[:, j])))
+    squarings = 0
+    while norm > 0.5:
+        norm *= 0.5
+        squarings += 1
+    scaled = matrix * 0.5**squarings
+    result = np.eye(n)
+    term = np.eye(n)
+    for k in range(1, TAYLOR_TERMS + 1):
+        term = _matmul(term, scaled) / k
+        result += term
+    for _ in range(squarings):
+        result = _matmul(result, result)
+    return result
 
 
 def _straddled_pieces(boundaries: np.ndarray, h: float, n_steps: int
@@ -104,16 +134,15 @@ def _straddled_pieces(boundaries: np.ndarray, h: float, n_steps: int
 
 
 def discretise(bench: AffineBench, profile: SpeedProfile, timestep_s: float,
-               n_steps: int) -> ExactPlant:
-    """The exact step map of `bench` and the tool forcing of every step of the profile. Every
-    matrix exponential (the step's and those of the pieces of straddled steps) is one batched
-    call: small LAPACK calls one at a time cost milliseconds each on a loaded machine."""
+               n_steps: int) -> Discretised:
+    """The exact step map of `bench` and the tool forcing of every step of the profile: the
+    matrix exponentials of the step and of the pieces of the straddled steps."""
     nx, h = len(bench.A), timestep_s
     M = _augmented(bench)
     boundaries = np.array([s.end_s for s in profile.segments])
     pieces = _straddled_pieces(boundaries, h, n_steps)
     durations = np.array([h] + [b - a for _, a, b in pieces])
-    maps = scipy.linalg.expm(M * durations[:, None, None])[:, :nx]
+    maps = np.array([expm(M * duration)[:nx] for duration in durations])
     step = maps[0]
     times = np.arange(n_steps + 1) * h
     angle, speed, accel = profile.sample(times)
@@ -124,146 +153,67 @@ def discretise(bench: AffineBench, profile: SpeedProfile, timestep_s: float,
         carried = piece[:, :nx] @ forcing[k] if start > k * h else 0.0
         forcing[k] = carried + piece[:, nx:nx + 3] @ np.array(profile.state_at(start)) + \
             piece[:, nx + 4]
-    return ExactPlant(phi=step[:, :nx], gamma=step[:, nx + 3], forcing=forcing,
+    return Discretised(phi=step[:, :nx], gamma=step[:, nx + 3], forcing=forcing,
                       tool_angle_rad=angle, tool_speed_rad_s=speed,
                       bench_dofs=bench.bench_dofs, timestep_s=h)
 
 
-@dataclass(frozen=True)
-class _PeriodMaps:
-    """One control period of `substeps` steps at a held voltage, all steps at once:
-    X[j] = powers[j] @ x + per_volt[j] * v + tool[p, j] for the j+1-th step of period p."""
-
-    powers: np.ndarray
-    per_volt: np.ndarray
-    tool: np.ndarray
-
-
-def _period_maps(plant: ExactPlant, substeps: int) -> _PeriodMaps:
-    nx = len(plant.phi)
-    powers = np.zeros((substeps, nx, nx))
-    per_volt = np.zeros((substeps, nx))
-    forcing = plant.forcing.reshape(-1, substeps, nx)
-    tool = np.zeros_like(forcing)
-    power, volt, accumulated = np.eye(nx), np.zeros(nx), np.zeros(forcing[:, 0].shape)
-    for j in range(substeps):
-        power = plant.phi @ power
-        volt = plant.phi @ volt + plant.gamma
-        accumulated = accumulated @ plant.phi.T + forcing[:, j]
-        powers[j], per_volt[j], tool[:, j] = power, volt, accumulated
-    return _PeriodMaps(powers=powers.reshape(-1, nx), per_volt=per_volt.ravel(), tool=tool)
-
-
-class _Readout:
-    """What the bench's sensors and the health check read from x and the tool angle: the
-    transducer tendon's torque (stiffness x (length - rest length), as the MuJoCo sensor) and
-    the spring's (k_s x length, as the trace)."""
-
-    def __init__(self, train: Drivetrain, k_s: float):
-        m, bench = train.model, train.bench_dofs
-        tool = train.tool_dof
-        n = len(bench)
-        self.current, self.angle = 2 * n, int(np.flatnonzero(bench == train.rotor_dof)[0])
-        self.speed = n + self.angle
-        transducer = tendon_coefficients(m, train.transducer_tendon)
-        stiffness = train.transducer_stiffness_Nm_per_rad
-        self.transducer = stiffness * transducer[bench]
-        self.transducer_tool = stiffness * transducer[tool]
-        self.transducer_rest = stiffness * m.tendon_lengthspring[train.transducer_tendon, 0]
-        spring = tendon_coefficients(m, train.spring_tendon)
-        self.spring, self.spring_tool = k_s * spring[bench], k_s * spring[tool]
-        self.n = n
-
-    def transducer_Nm(self, x: np.ndarray, tool_angle_rad: float) -> float:
-        return float(self.transducer @ x[:self.n] + self.transducer_tool * tool_angle_rad
-                     - self.transducer_rest)
-
-    def spring_Nm(self, x: np.ndarray, tool_angle_rad: float) -> float:
-        return float(self.spring @ x[:self.n] + self.spring_tool * tool_angle_rad)
+@jit(compiled.PLANT_STEP_SIGNATURE)
+def exact_step(ints: np.ndarray, reals: np.ndarray, table: np.ndarray, qpos: np.ndarray,
+               qvel: np.ndarray, act: np.ndarray, clock: np.ndarray, step: int,
+               held_V: float) -> None:
+    """The exact plant: x[k+1] = Phi x[k] + gamma v + g[k] on the loop's MuJoCo-shaped arrays.
+    ints = [n bench joints, tool qpos, tool dof, current index, the n bench dofs];
+    reals = [time step s, v_max V, Phi row by row, gamma, then nx slots of workspace for x[k]
+    (an array allocated per step would cost ten times the step)]; table[k] = [g[k], the tool's
+    angle and speed at the end of step k]."""
+    n = ints[0]
+    nx = 2 * n + 1
+    gamma = 2 + nx * nx
+    x = gamma + nx
+    for j in range(n):
+        reals[x + j] = qpos[ints[4 + j]]
+        reals[x + n + j] = qvel[ints[4 + j]]
+    reals[x + 2 * n] = act[ints[3]]
+    voltage = clamp_voltage(held_V, reals[1])
+    for row in range(nx):
+        value = reals[gamma + row] * voltage + table[step, row]
+        for col in range(nx):
+            value += reals[2 + row * nx + col] * reals[x + col]
+        if row < n:
+            qpos[ints[4 + row]] = value
+        elif row < 2 * n:
+            qvel[ints[4 + row - n]] = value
+        else:
+            act[ints[3]] = value
+    qpos[ints[1]] = table[step, nx]
+    qvel[ints[2]] = table[step, nx + 1]
+    clock[0] += reals[0]  # as MuJoCo advances its time
 
 
-def _fill(rec: _Recorder, states: np.ndarray, plant: ExactPlant, start: int, end: int) -> None:
-    """Copy the states of steps [start, end) into the recorder's MuJoCo-shaped buffers."""
-    n = len(plant.bench_dofs)
-    rec.qpos[start:end, plant.bench_dofs] = states[start:end, :n]
-    rec.qvel[start:end, plant.bench_dofs] = states[start:end, n:2 * n]
-    rec.current[start:end] = states[start:end, 2 * n]
-    rec.n_fine = end
+def exact_plant(bench: Bench) -> Plant:
+    """The exact plant of the bench for the loop, at rest (preloaded) as the MuJoCo engine starts;
+    a drivetrain that is not linear is refused."""
+    train, run = bench.drivetrain, bench.run
+    model = linear_model(train)
+    n_steps = n_control_samples(bench) * run.substeps()
+    exact = discretise(model, bench.profile, run.timestep_s, n_steps)
+    d = mujoco.MjData(train.model)
+    held = initial_state(bench, d)
+    dofs = exact.bench_dofs
+    ints = np.concatenate([[len(dofs), train.tool_qpos, train.tool_dof, train.current_act],
+                           dofs]).astype(np.int64)
+    reals = np.concatenate([[run.timestep_s, train.parameters().voltage_limit_V],
+                            exact.phi.ravel(), exact.gamma, np.zeros(len(exact.gamma))])
+    table = np.column_stack([exact.forcing, exact.tool_angle_rad[1:], exact.tool_speed_rad_s[1:]])
+    return Plant(step=exact_step, ints=ints, reals=reals, table=np.ascontiguousarray(table),
+                 qpos=d.qpos.copy(), qvel=d.qvel.copy(), act=d.act.copy(),
+                 clock=np.zeros(1), bad_accel=np.zeros(1, dtype=np.int32), held_V=held,
+                 running=lambda: contextlib.nullcontext(callbacks.WarningLog()))
 
 
 def simulate_exact(bench: Bench, listener: Listener | None = None,
                    chunk_samples: int = 200) -> Trace:
-    """`simulation.simulate` on the exact plant: the same sampling, noise, controller, delay,
-    health checks and trace; the drivetrain must be linear (refused otherwise)."""
-    train, run = bench.drivetrain, bench.run
-    model = linear_model(train)
-    substeps, h = run.substeps(), run.timestep_s
-    n_samples = n_control_samples(bench)
-    n_steps = n_samples * substeps
-    plant_params = train.parameters()
-    circuit = ArmatureCircuit(plant_params.resistance_ohm, plant_params.inductance_H,
-                              plant_params.torque_constant_Nm_per_A,
-                              plant_params.voltage_limit_V)
-    plant = discretise(model, bench.profile, h, n_steps)
-    maps = _period_maps(plant, substeps)
-    k_s = plant_params.spring_stiffness_Nm_per_rad
-    readout = _Readout(train, k_s)
-    spring_coef = tendon_coefficients(train.model, train.spring_tendon)
-    ideal_at_samples = _ideal_torque_at(bench, n_steps, substeps)
-    d = mujoco.MjData(train.model)
-    held = initial_state(bench, d)
-    bench.controller.reset()
-    rec = _Recorder(n_samples, substeps, train.model.nq, train.model.nv,
-                    bench.controller.telemetry_keys)
-    rec.time[:] = np.concatenate([[0.0], np.cumsum(np.full(n_steps, h))])  # as MuJoCo sums
-    rec.qpos[:, train.tool_qpos] = plant.tool_angle_rad
-    rec.qvel[:, train.tool_dof] = plant.tool_speed_rad_s
-    nx = len(plant.phi)
-    states = np.zeros((n_steps + 1, nx))
-    states[0] = np.concatenate([d.qpos[plant.bench_dofs], d.qvel[plant.bench_dofs],
-                                [d.act[train.current_act]]])
-    saturation = _SaturationWatch(plant_params.voltage_limit_V,
-                                  round(run.limit_cycle_window_s * run.control_rate_Hz))
-    status, message, done, sent = "completed", "", 0, 0
-    wall_start = time.perf_counter()
-    try:
-        x = states[0]
-        for sample in range(n_samples):
-            k = sample * substeps
-            measurement = bench.sensors.measure(
-                rec.time[k], x[readout.current], x[readout.angle], x[readout.speed],
-                readout.transducer_Nm(x, plant.tool_angle_rad[k]))
-            command = bench.controller.update(measurement)
-            if run.delay_samples == 0:
-                held = command
-            rec.sample(measurement, command, bench.controller.telemetry)
-            applied = circuit.clamp(held)
-            rec.voltage[k:k + substeps] = applied
-            block = maps.powers @ x + maps.per_volt * applied + maps.tool[sample].ravel()
-            states[k + 1:k + substeps + 1] = block.reshape(substeps, nx)
-            done = k + substeps
-            x = states[done]
-            held = command
-            error = readout.spring_Nm(x, plant.tool_angle_rad[done]) - \
-                ideal_at_samples[sample + 1]
-            status, message = check_divergence(rec.time[done], error, run.divergence_error_Nm,
-                                                unstable=not np.all(np.isfinite(x)))
-            if status == "completed":
-                status, message = saturation.check(command, rec.time[done])
-            if status != "completed":
-                break
-            if listener is not None and (sample + 1) % chunk_samples == 0:
-                _fill(rec, states, plant, sent, done)
-                sent = _send_chunk(listener, bench, rec, spring_coef, k_s, sent)
-        rec.voltage[done] = circuit.clamp(held)
-    except KeyboardInterrupt:
-        status, message = "interrupted", "interrupted by the user"
-    except Exception as exc:  # noqa: BLE001 - any failure keeps the partial trace
-        status, message = "failed", f"{type(exc).__name__}: {exc}"
-    _fill(rec, states, plant, 0, done + 1)
-    if listener is not None:
-        _send_chunk(listener, bench, rec, spring_coef, k_s, sent, status, message)
-    trace = _build_trace(bench, rec, spring_coef, k_s, status, message)
-    trace.extra["wall_time_s"] = time.perf_counter() - wall_start
-    return trace
-
+    """`simulation.simulate` on the exact plant: the same loop (sampling, noise, controller,
+    delay, health checks, trace); the drivetrain must be linear (refused otherwise)."""
+    return run_plant(bench, exact_plant(bench), listener, chunk_samples)
