@@ -1,10 +1,12 @@
 """Benchmark: the exact engine against the MuJoCo engine on the same scenario, in the same process.
 
-Prints, best of --repeat, for each engine: the loop's wall time (the trace's `wall_time_s`, as
-`jointsim run` reports it) and the whole simulate call (the exact engine's setup included: the
-linearity check, the linear model, its discretisation), the real-time factors, and the ratio
-MuJoCo / exact. Targets (issue 9): exact >= 30x real time and >= 20x faster than MuJoCo.
-The first exact run is reported apart: it includes any one-off compilation.
+Prints, best of --repeat (the runs interleaved), for each engine: the loop's wall time (the
+trace's `wall_time_s`, as `jointsim run` reports it) and the whole simulate call (the exact
+engine's setup included: the linearity check, the linear model, its discretisation), the
+real-time factors, and the ratios MuJoCo / exact. Targets (issue 9): exact >= 30x real time and
+>= 20x faster than MuJoCo. The exact engine is also timed with the `constant` controller: the
+plant and the loop's bookkeeping without a controller's cost, so the difference is the
+controller kernel's. The first exact run is reported apart: it includes one-off compilation.
 
     python scripts/bench_exact.py [--repeat 5] [--set section.key=value ...]
 """
@@ -12,7 +14,6 @@ The first exact run is reported apart: it includes any one-off compilation.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 from jointsim.exact import simulate_exact
@@ -36,25 +37,32 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
     scenario = load_scenario(overrides=args.overrides)
-    exact_scenario = dataclasses.replace(scenario,
-                                         run=dataclasses.replace(scenario.run, engine="exact"))
-    first = timed(simulate_exact, exact_scenario)
-    best = {"mujoco": (float("inf"),) * 2, "exact": (float("inf"),) * 2}
+    cases = {
+        "mujoco": (simulate, scenario),
+        "exact": (simulate_exact, load_scenario(overrides=args.overrides
+                                                + ['run.engine="exact"'])),
+        "exact, constant controller": (simulate_exact, load_scenario(overrides=args.overrides + [
+            'run.engine="exact"', 'controller.name="constant"', "run.divergence_error_Nm=1e9",
+            "run.limit_cycle_window_s=0.0"])),
+    }
+    first = timed(*cases["exact"])
+    best = {name: (float("inf"), float("inf")) for name in cases}
     for _ in range(args.repeat):
-        for name, engine, which in (("mujoco", simulate, scenario),
-                                    ("exact", simulate_exact, exact_scenario)):
-            loop, whole, sim = timed(engine, which)
+        for name, case in cases.items():
+            loop, whole, sim = timed(*case)
             best[name] = (min(best[name][0], loop), min(best[name][1], whole))
     print(f"scenario {scenario.name}, controller {scenario.controller}: {sim:.3f} s simulated, "
           f"best of {args.repeat}")
-    print(f"first exact run (compilation included): loop {first[0]:.4f} s, whole {first[1]:.4f} s")
+    print(f"first exact run (one-off compilation included): loop {first[0]:.4f} s, "
+          f"whole {first[1]:.4f} s")
     for name, (loop, whole) in best.items():
-        print(f"{name:7s} loop {loop:.4f} s ({sim / loop:7.1f} x real time)   whole simulate "
-              f"{whole:.4f} s ({sim / whole:7.1f} x real time)")
-    ratio_loop = best["mujoco"][0] / best["exact"][0]
-    ratio_whole = best["mujoco"][1] / best["exact"][1]
-    print(f"mujoco / exact: loop {ratio_loop:.1f} x, whole simulate {ratio_whole:.1f} x "
-          f"(targets: exact >= 30 x real time, >= 20 x faster)")
+        print(f"{name:27s} loop {loop:.4f} s ({sim / loop:6.1f} x real time)   whole simulate "
+              f"{whole:.4f} s ({sim / whole:6.1f} x real time)")
+    mujoco, exact = best["mujoco"], best["exact"]
+    print(f"mujoco / exact: loop {mujoco[0] / exact[0]:.1f} x, whole simulate "
+          f"{mujoco[1] / exact[1]:.1f} x (targets: exact >= 30 x real time, >= 20 x faster)")
+    share = 1.0 - best["exact, constant controller"][0] / exact[0]
+    print(f"controller {scenario.controller}'s share of the exact loop: {100 * share:.0f} %")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from .exact import simulate_exact
 from .metrics import compute_metrics
 from .scenario import Scenario, build_bench, resolved_toml
 from .simulation import Bench, Listener, simulate
@@ -46,7 +45,9 @@ def run_bench(scenario: Scenario, bench: Bench, listener: Listener | None = None
               chunk_samples: int = 1000) -> RunResult:
     """Simulate an already built (possibly modified) bench of `scenario` and compute the
     metrics."""
-    engine = simulate_exact if bench.run.engine == "exact" else simulate
+    engine = simulate
+    if bench.run.engine == "exact":
+        from .exact import simulate_exact as engine  # imported (and compiled) only when used
     trace = engine(bench, listener=listener, chunk_samples=chunk_samples)
     plant = bench.drivetrain.parameters()
     metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,

@@ -204,12 +204,20 @@ def mujoco_step(ints: np.ndarray, reals: np.ndarray, table: np.ndarray, qpos: np
 
 
 @jit()
+def _copy(target: np.ndarray, start: int, source: np.ndarray) -> None:
+    """target[start:start + len(source)] = source, element by element (a slice assignment
+    costs about 50 ns in compiled code, more than the copy of a few numbers)."""
+    for j in range(source.shape[0]):
+        target[start + j] = source[j]
+
+
+@jit()
 def _record_step(fine: np.ndarray, row: int, clock: np.ndarray, current: float, voltage: float,
                  qpos: np.ndarray, qvel: np.ndarray) -> None:
-    fine[row, 0], fine[row, 1], fine[row, 2] = clock[0], current, voltage
-    nq = qpos.shape[0]
-    fine[row, 3:3 + nq] = qpos
-    fine[row, 3 + nq:] = qvel
+    record = fine[row]
+    record[0], record[1], record[2] = clock[0], current, voltage
+    _copy(record, 3, qpos)
+    _copy(record, 3 + qpos.shape[0], qvel)
 
 
 @jit()
@@ -247,9 +255,9 @@ def run_samples(update, controller_params: np.ndarray, controller_state: np.ndar
         if delay == 0:
             held[0] = command
         row = control[sample]
-        row[:5] = measurement
+        _copy(row, 0, measurement)
         row[5] = command
-        row[6:] = telemetry
+        _copy(row, 6, telemetry)
         counters[3] = sample + 1
         applied = clamp_voltage(held[0], v_max)
         for _ in range(substeps):
