@@ -223,7 +223,20 @@ def _record_step(fine: np.ndarray, row: int, clock: np.ndarray, current: float, 
 @jit()
 def _torque_error(spring_coef: np.ndarray, qpos: np.ndarray, spring_k: float,
                   ideal_Nm: float) -> float:
-    return spring_coef @ qpos * spring_k - ideal_Nm
+    """For the divergence check only (the trace's torque is computed apart): a plain loop, as a
+    compiled dot of a few numbers calls BLAS (about 150 ns)."""
+    length = 0.0
+    for j in range(qpos.shape[0]):
+        length += spring_coef[j] * qpos[j]
+    return length * spring_k - ideal_Nm
+
+
+@jit()
+def _all_finite(values: np.ndarray) -> bool:
+    for value in values:
+        if not math.isfinite(value):
+            return False
+    return True
 
 
 def run_samples(update, controller_params: np.ndarray, controller_state: np.ndarray,
@@ -271,7 +284,7 @@ def run_samples(update, controller_params: np.ndarray, controller_state: np.ndar
         error = _torque_error(spring_coef, qpos, reals[_SPRING_K], ideal_Nm[sample + 1])
         info[0], info[1] = clock[0], error
         if warned[0] != 0 or bad_accel[0] > 0 or not math.isfinite(error) \
-                or not np.all(np.isfinite(act)):
+                or not _all_finite(act):
             status = UNSTABLE
         elif abs(error) > reals[_BOUND]:
             status = BEYOND_BOUND
