@@ -292,7 +292,7 @@ def test_check_reports_the_default_bench_against_the_spec():
 def test_check_refuses_speeds_beyond_the_back_emf(capsys):
     # direct drive: k_m = 3 Nm/A, so 300 V carry it to 955 rpm at most
     path = MODELS_DIR / "drivetrains" / "direct_drive" / "direct_drive.xml"
-    assert cli.main(["check", str(path), "--set", "tool.rundown_speed_rpm=1000.0"]) == 1
+    assert cli.main(["check", str(path), "--set", "tool.rundown_speed_rpm=1000.0"]) == 3
     assert "cannot follow" in capsys.readouterr().out
 
 

@@ -464,7 +464,7 @@ def test_live_stream_reaches_a_viewer_on_loopback(tmp_path):
         xml.write_text(THREE_BODY_XML)
         out = tmp_path / "run"
         assert main(["run", str(xml), "--out", str(out), "--connect", str(port)]
-                    + [f"--set={s}" for s in COARSE]) == 0
+                    + [f"--set={s}" for s in COARSE]) in (0, 3)  # completed (R1 aside)
     finally:
         server.terminate()
         server.wait(timeout=10)

@@ -5,7 +5,7 @@ ModelError naming the element. Then: the inertia the tool sees, the spring path'
 resonances of the linearised bench, the motor's limits at the voltage limit, and whether the
 drivetrain can follow the default tightening at all. That last verdict is quasi-static: the motor
 follows theta_r = theta_t + T_ideal / k_path exactly, L di/dt and the spring's own dynamics are
-left out, so a "yes" is necessary, not sufficient. Exit status 0 if it can, 1 if it cannot.
+left out, so a "yes" is necessary, not sufficient. Exit status 0 if it can, 3 if it cannot.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from .drivetrain import (
     read_parameters,
     rotor_compliance_rad_per_Nm,
 )
+from .errors import EXIT_OK, EXIT_REQUIREMENT_FAILED
 from .linearise import Mode, held_tool_system, modes
 from .scenario import Scenario, load_scenario
 from .screw import TwoZoneJoint, build_joint, ideal_torque
@@ -196,7 +197,12 @@ def format_report(r: CheckReport) -> str:
          f"{p.neglected_mode_Hz:.0f} Hz")
     ratio = r.bench_inertia_kgm2 / r.screw_inertia_kgm2 if r.screw_inertia_kgm2 > 0 else np.inf
     lines = [
-        f"jointsim check: {r.source}  naming contract and parameters ok",
+        f"jointsim check: {r.source}",
+        "  controllers: all accept it (constant, pid, ff, ff_current, lqg)" if
+        p.transducer_at_tool else
+        "  controllers: ff, ff_current and lqg (the default) REFUSE it: its torque transducer "
+        "is away from the tool; pid and constant accept it (run it with --controller pid)",
+        "  naming contract and parameters ok",
         "  inertia the tool sees",
         f"    moved by the tool itself (joint tool)      {r.tool_side_inertia_kgm2:.3e} kg m^2",
         f"    bench behind the spring, at the tool      {r.bench_inertia_kgm2:.3e} kg m^2 "
@@ -239,14 +245,4 @@ def format_report(r: CheckReport) -> str:
 def cmd_check(args: argparse.Namespace) -> int:
     report = assess(args.model, args.overrides)
     print(format_report(report))
-    return 0 if report.feasible else 1
-
-
-def add_command(commands: argparse._SubParsersAction) -> None:
-    """Register `jointsim check MODEL.xml [--set SECTION.KEY=VALUE]...`."""
-    check = commands.add_parser("check", help="validate a drivetrain MJCF and rate it")
-    check.add_argument("model", type=Path, help="drivetrain MJCF file")
-    check.add_argument("--set", dest="overrides", action="append", default=[],
-                       metavar="SECTION.KEY=VALUE",
-                       help="override a default-scenario value (joint, tool) to rate against")
-    check.set_defaults(handler=cmd_check)
+    return EXIT_OK if report.feasible else EXIT_REQUIREMENT_FAILED

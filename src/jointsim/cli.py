@@ -1,46 +1,209 @@
-"""The `jointsim` command line. Errors are printed as one message, without a traceback."""
+"""The `jointsim` command line: every command's options, one-line errors, the exit status.
+
+Importing this module is cheap: a command's module (and with it MuJoCo, python-control, rerun)
+is imported only when that command runs, so `jointsim --help` and a mistyped option answer at
+once. Errors are printed as one line without a traceback; SIGTERM is handled like Ctrl-C.
+"""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
+import os
+import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
-from . import check, evaluation, viewer
-from .errors import JointsimError
-from .metrics import R1_FRACTION, R2_LIMIT_DEG
-from .runs import RunResult, default_out_dir, run_scenario, write_run
-from .scenario import load_scenario, shortcut_overrides
+from .errors import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_REQUIREMENT_FAILED,
+    EXIT_STATUS_HELP,
+    JointsimError,
+)
+
+if TYPE_CHECKING:
+    from .runs import RunResult
+from .viewer import LOOPBACK, VIEWER_PORT, WEB_VIEWER_PORT
+
+JOINTS = ("hard", "soft", "stiffest", "custom")
+EVALUATE_CONTROLLERS = "pid,ff,ff_current,lqg"
+EVALUATE_CONDITIONS = "nominal,model_error,noise"
+MODEL_ERROR_CORNERS = 16
 
 
-def _add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scenario", nargs="?", default=None,
-                        help="scenario TOML or drivetrain MJCF (default: two_stage_hard)")
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the epilog's layout and shows every meaningful default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        hidden = default is None or isinstance(default, bool) or default == [] or \
+            default is argparse.SUPPRESS
+        if not hidden and "%(default)" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+def _command(module: str, function: str) -> Callable[[argparse.Namespace], int]:
+    """A handler that imports jointsim.<module> only when the command runs."""
+    def handler(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(f"jointsim.{module}"), function)(args)
+    return handler
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a port: it must be in [1, 65535]")
+    return port
+
+
+def _subparser(commands: argparse._SubParsersAction, name: str, summary: str,
+               description: str = "") -> argparse.ArgumentParser:
+    return commands.add_parser(name, help=summary, description=description or summary,
+                               formatter_class=_HelpFormatter, epilog=EXIT_STATUS_HELP)
+
+
+def _add_set(parser: argparse.ArgumentParser, what: str = "scenario") -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="SECTION.KEY=VALUE", help="override one scenario value")
-    parser.add_argument("--seed", type=int, default=None, help="seed of every random draw")
+                        metavar="SECTION.KEY=VALUE",
+                        help=f"override one {what} value, e.g. joint.name=soft (repeatable; a "
+                             f"path is relative to the current folder)")
+
+
+def _add_run(commands: argparse._SubParsersAction) -> None:
+    run = _subparser(commands, "run", "simulate one tightening and write its results",
+                     "Simulate one tightening: print a summary and write metrics.json, "
+                     "trace.csv, scenario.toml and run.rrd into the run folder.")
+    run.add_argument("scenario", nargs="?", default=None,
+                     help="scenario TOML or drivetrain MJCF (default: "
+                          "models/scenarios/two_stage_hard.toml)")
+    run.add_argument("--joint", default=None, choices=JOINTS,
+                     help="joint law (stiffest needs a slower tool: "
+                          "models/scenarios/two_stage_stiffest.toml)")
+    run.add_argument("--controller", default=None,
+                     help="constant, pid, ff, ff_current or lqg (the default)")
+    _add_set(run)
+    run.add_argument("--seed", type=int, default=None, help="seed of every random draw")
+    run.add_argument("--out", type=Path, default=None,
+                     help="run folder (default: runs/<scenario>-<joint>-<controller>-<rate>-"
+                          "<timestamp>/); must be new or empty")
+    run.add_argument("--force", action="store_true",
+                     help="with --out: replace the run already in that folder (only the files "
+                          "jointsim writes are removed)")
+    run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    live = run.add_mutually_exclusive_group()
+    live.add_argument("--spawn", action="store_true",
+                      help="open the rerun viewer and stream to it while the run goes on")
+    live.add_argument("--serve", action="store_true",
+                      help=f"serve the rerun web viewer on {LOOPBACK} and stream to it; kept "
+                           f"until Ctrl-C")
+    live.add_argument("--connect", metavar="ADDR", default=None,
+                      help="stream to a running viewer: PORT, HOST:PORT or rerun+http:// URL")
+    run.set_defaults(handler=cmd_run)
+
+
+def _add_viewing(commands: argparse._SubParsersAction) -> None:
+    view = _subparser(commands, "view", "open a run folder or .rrd in the rerun viewer",
+                      "Open a run's recording in the rerun viewer (needs a display), or with "
+                      "--serve serve the web viewer on 127.0.0.1 and print the address that "
+                      "opens the recording.")
+    view.add_argument("path", help="run folder (with run.rrd) or .rrd file")
+    view.add_argument("--serve", action="store_true",
+                      help=f"serve the web viewer on {LOOPBACK} instead of opening a window "
+                           f"(works without a display)")
+    view.add_argument("--port", type=_port, default=VIEWER_PORT,
+                      help="the viewer's data port (loopback)")
+    view.add_argument("--web-port", type=_port, default=WEB_VIEWER_PORT,
+                      help="with --serve: the web page's port (loopback)")
+    view.set_defaults(handler=_command("viewer", "cmd_view"))
+    compare = _subparser(commands, "compare",
+                         "put several runs into one recording, each under its own prefix",
+                         "Put several runs into one recording (each under its run folder's "
+                         "name) and print a table of their max error, R1 and R2.")
+    compare.add_argument("runs", nargs="+", help="run folders (with run.rrd) or .rrd files")
+    compare.add_argument("--out", type=Path, required=True,
+                         help="the comparison .rrd to write (replaced if it exists)")
+    compare.set_defaults(handler=_command("viewer", "cmd_compare"))
+
+
+def _add_evaluation(commands: argparse._SubParsersAction) -> None:
+    ev = _subparser(commands, "evaluate", "the study's evaluation matrix of controllers",
+                    "Run every controller under nominal, model-error and noise conditions "
+                    "(one full run each) in a pool of worker processes, then the torque step. "
+                    "Each finished run is stored at once in OUT/rows.jsonl; the same command "
+                    "again resumes, skipping finished runs.")
+    ev.add_argument("scenario", nargs="?", default=None,
+                    help="base scenario TOML (default: two_stage_hard)")
+    _add_set(ev, "base-scenario")
+    ev.add_argument("--controllers", default=EVALUATE_CONTROLLERS,
+                    help="comma-separated controllers to evaluate")
+    ev.add_argument("--joints", default="hard,soft",
+                    help=f"comma-separated, of {', '.join(JOINTS)}")
+    ev.add_argument("--rates", default="10k,20k", help="control rates, e.g. 10k,20k or 20000")
+    ev.add_argument("--delays", default=None,
+                    help="computation delays in samples: 0, 1 or 0,1 (default: the "
+                         "scenario's)")
+    ev.add_argument("--conditions", default=EVALUATE_CONDITIONS,
+                    help="nominal: exact design, no noise; model_error: J_m, R, L, k_m off by "
+                         "+-10 %%; noise: exact design, sensor noise, several seeds")
+    ev.add_argument("--corners", type=int, default=MODEL_ERROR_CORNERS,
+                    help=f"how many of the {MODEL_ERROR_CORNERS} model-error corners to run")
+    ev.add_argument("--seeds", type=int, default=5, help="noise condition: seeds 0..N-1")
+    ev.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default: one per processor)")
+    ev.add_argument("--no-torque-step", dest="torque_step", action="store_false",
+                    help="skip the torque-step check after the matrix")
+    ev.add_argument("--out", type=Path, default=Path("runs/evaluate"),
+                    help="output folder: rows.jsonl, evaluate.csv, evaluate.json; given again, "
+                         "finished runs are kept")
+    ev.set_defaults(handler=_command("evaluation", "cmd_evaluate"))
+    st = _subparser(commands, "torque-step", "the motor check: tool held, torque stepped",
+                    "Hold the tool still and step the reference torque: rise time, settling "
+                    "time into the 2 % band, overshoot.")
+    st.add_argument("scenario", nargs="?", default=None, help="scenario TOML")
+    _add_set(st)
+    st.add_argument("--controller", default=None, help="controller (default: the scenario's)")
+    st.add_argument("--from", dest="from_Nm", type=float, default=0.0,
+                    help="reference torque before the step, Nm")
+    st.add_argument("--to", dest="to_Nm", type=float, default=50.0,
+                    help="reference torque after the step, Nm")
+    st.add_argument("--duration", type=float, default=0.05, help="simulated time, s")
+    st.set_defaults(handler=_command("evaluation", "cmd_torque_step"))
+
+
+def _add_check(commands: argparse._SubParsersAction) -> None:
+    check = _subparser(commands, "check", "validate a drivetrain MJCF and rate it",
+                       "Validate a drivetrain against the naming contract (models/README.md) "
+                       "and print what a bench designer needs: inertias, stiffness, "
+                       "resonances, motor limits, which controllers accept it, and whether it "
+                       "can drive the default tightening.")
+    check.add_argument("model", type=Path, help="drivetrain MJCF file")
+    _add_set(check, "default-scenario (joint, tool)")
+    check.set_defaults(handler=_command("check", "cmd_check"))
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jointsim", description=(
-        "Simulate an electric-motor joint simulator: a servo motor behind a torsion spring "
-        "that makes a tightening tool feel a screw joint."))
-    commands = parser.add_subparsers(dest="command", required=True)
-    run = commands.add_parser("run", help="simulate one tightening and write its results")
-    _add_scenario_arguments(run)
-    run.add_argument("--joint", default=None, help="hard, soft, stiffest or custom")
-    run.add_argument("--controller", default=None, help="controller name")
-    run.add_argument("--out", type=Path, default=None,
-                     help="output folder (default runs/<scenario>-<timestamp>/)")
-    viewer.add_run_arguments(run)
-    run.set_defaults(handler=cmd_run)
-    viewer.add_command(commands)
-    evaluation.add_command(commands)
-    check.add_command(commands)
+    parser = argparse.ArgumentParser(
+        prog="jointsim", formatter_class=_HelpFormatter, epilog=EXIT_STATUS_HELP,
+        description="Simulate an electric-motor joint simulator: a servo motor behind a "
+                    "torsion spring that makes a tightening tool feel a screw joint.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_run(commands)
+    _add_viewing(commands)
+    _add_evaluation(commands)
+    _add_check(commands)
     return parser
+
+
+# --------------------------------------------------------------------------- jointsim run
 
 
 def _verdict(ok: bool) -> str:
@@ -48,62 +211,108 @@ def _verdict(ok: bool) -> str:
 
 
 def summary(result: RunResult) -> str:
-    """The short terminal summary of a run."""
+    """The short terminal summary of a run; an unfinished run's verdicts are 'not evaluated'."""
+    from .metrics import R1_FRACTION, R2_LIMIT_DEG
+    from .scenario import run_label
+
     s, m = result.scenario, result.metrics
     final = s.joint.final_target_Nm
+    done = m["status"] == "completed"
+    unfinished = f"not evaluated ({m['status']} at t = {m['sim_time_s']:.4f} s)"
+    r1 = f"R1 {_verdict(m['R1_pass'])} (limit {R1_FRACTION * final:.2f} Nm)" if done else \
+        f"R1 {unfinished}"
+    r2 = f"R2 {_verdict(m['R2_pass'])} (limit {R2_LIMIT_DEG:g} deg)" if done else \
+        f"R2 {unfinished}"
     lines = [
-        f"jointsim run: {s.name}  (drivetrain {s.drivetrain.name}, joint {s.joint.name}, "
-        f"controller {s.controller}, {s.run.control_rate_Hz / 1e3:g} kHz, "
+        f"jointsim run: {run_label(s)}  (scenario {s.name}, drivetrain {s.drivetrain.name}, "
+        f"joint {s.joint.name}, controller {s.controller}, {s.run.control_rate_Hz / 1e3:g} kHz, "
         f"delay {s.run.delay_samples} sample)",
         f"  profile: rundown {m['profile_rundown_s'] * 1e3:.2f} ms, first stage "
         f"{m['profile_first_stage_s'] * 1e3:.2f} ms, second stage "
         f"{m['profile_second_stage_s'] * 1e3:.2f} ms",
         f"  max |T_m - T_ideal| after snug  {m['max_torque_error_after_snug_Nm']:8.3f} Nm "
-        f"({m['max_torque_error_pct']:.2f} % of T_final)   R1 {_verdict(m['R1_pass'])} "
-        f"(limit {R1_FRACTION * final:.2f} Nm)",
+        f"({m['max_torque_error_pct']:.2f} % of T_final)   {r1}",
         f"  rms error after snug            {m['rms_torque_error_after_snug_Nm']:8.3f} Nm",
         f"  standstill angle error          {m['standstill_max_angle_error_deg']:8.3f} deg"
-        f"                    R2 {_verdict(m['R2_pass'])} (limit {R2_LIMIT_DEG:g} deg)",
+        f"                    {r2}",
         f"  peak voltage {m['peak_voltage_V']:.1f} V (saturated "
         f"{100 * m['voltage_saturation_fraction']:.1f} % of samples), peak current "
         f"{m['peak_current_A']:.1f} A, peak tool torque {m['peak_tool_torque_Nm']:.2f} Nm",
         f"  simulated {m['sim_time_s']:.3f} s in {m['wall_time_s']:.2f} s wall "
         f"({m['real_time_factor']:.2f} x real time)",
     ]
-    if m["status"] != "completed":
+    if not done:
         lines.insert(1, f"  RUN {m['status'].upper()}: {m['message']}")
     return "\n".join(lines)
 
 
+def run_exit_status(metrics: dict) -> int:
+    """0 completed with R1 and R2 met, 3 completed with one failed, 1 not completed."""
+    if metrics["status"] != "completed":
+        return EXIT_FAILED
+    return EXIT_OK if metrics["R1_pass"] and metrics["R2_pass"] else EXIT_REQUIREMENT_FAILED
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    from .runs import check_run_folder, clear_run_folder, default_out_dir, run_bench, write_run
+    from .scenario import build_bench, load_scenario, run_label, shortcut_overrides
+
     shortcuts = shortcut_overrides(joint=args.joint, controller=args.controller, seed=args.seed)
     scenario = load_scenario(args.scenario, shortcuts + args.overrides)
+    if args.force and args.out is None:
+        raise JointsimError("--force goes with --out (a default run folder is always new)")
     out = args.out or default_out_dir(scenario)
-    live = viewer.live_session(args, scenario.name, out)  # None unless streaming live
+    check_run_folder(out, args.force)
+    live = None
+    if args.spawn or args.serve or args.connect:
+        from . import viewer  # rerun is imported only for live viewing
+
+        live = viewer.live_session(args, run_label(scenario), out)
+        live.check()  # a missing viewer or display, a busy port: refused before simulating
+    bench = build_bench(scenario)
+    if args.force:
+        clear_run_folder(out)
     with live or contextlib.nullcontext():
-        stream = live.stream(scenario.joint.final_target_Nm) if live else None
-        result = run_scenario(scenario, stream=stream)
+        listener = live.stream(scenario.joint.final_target_Nm)(bench) if live else None
+        result = run_bench(scenario, bench, listener)
         paths = write_run(result, out, rrd=not args.no_rrd and live is None)
         if live:
             paths += live.finish(result.trace)
         print(summary(result))
-        print(f"  wrote {', '.join(str(p) for p in paths)}")
+        print(f"  wrote {', '.join(str(p) for p in paths)}", flush=True)
         if live:
             live.wait_while_serving()
-    return 0 if result.metrics["status"] == "completed" else 1
+    return run_exit_status(result.metrics)
 
 
-def main(argv: Sequence[str] | None = None) -> Any:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+# --------------------------------------------------------------------------- entry point
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # a kill ends like Ctrl-C
     try:
+        args = build_parser().parse_args(argv)
         return args.handler(args)
     except JointsimError as exc:
         print(f"jointsim: error: {exc}", file=sys.stderr)
-        return 2
+        return exc.exit_status
     except KeyboardInterrupt:
         print("jointsim: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_FAILED
+    except BrokenPipeError:  # the reader went away (`jointsim ... | head`): nothing to report
+        with contextlib.suppress(OSError):
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - no flush error at exit
+        return EXIT_OK
+    except OSError as exc:  # e.g. a disk full while writing: one line, not a traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"jointsim: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,29 @@
-"""The errors jointsim reports to users. Each names the file, the field and what is allowed."""
+"""The errors jointsim reports to users, and the exit status of every command. Each error names
+the file, the field and what is allowed."""
+
+# Exit status of every command, defined once (printed by `jointsim --help`, README: Exit codes).
+EXIT_OK = 0
+"""Completed, and every requirement it checks met."""
+EXIT_FAILED = 1
+"""Diverged, interrupted or failed (the files written so far are kept)."""
+EXIT_BAD_INPUT = 2
+"""Bad input: a scenario, drivetrain, option or output location refused before simulating."""
+EXIT_REQUIREMENT_FAILED = 3
+"""Completed, but a requirement (R1 or R2) failed."""
+EXIT_STATUS_HELP = """\
+exit status:
+  0  completed, and every requirement checked met (run: R1 and R2; check: it can drive the
+     tightening; evaluate: every run of the matrix done, whatever its verdict)
+  1  diverged, interrupted (Ctrl-C or SIGTERM) or failed; the files written so far are kept
+  2  bad input: scenario, drivetrain, option or output location refused before simulating
+  3  completed, but a requirement failed (run: R1 or R2; check: it cannot drive it)"""
 
 
 class JointsimError(Exception):
-    """Base class: an error with a message meant for the user, printed without a traceback."""
+    """Base class: an error with a message meant for the user, printed without a traceback;
+    the command then exits with `exit_status`."""
+
+    exit_status = EXIT_BAD_INPUT
 
 
 class ScenarioError(JointsimError):
@@ -19,3 +40,8 @@ class ProfileError(JointsimError):
 
 class DesignError(JointsimError):
     """A controller structure cannot be designed for the given drivetrain."""
+
+
+class OutputError(JointsimError):
+    """An output location cannot be used (an existing file, an uncreatable folder, a folder
+    holding another run)."""

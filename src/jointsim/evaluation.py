@@ -8,21 +8,20 @@ Conditions (each case is one full run of the scenario):
 - noise: exact design, sensor noise on at the scenario's levels, seeds 0..n-1.
 A diverged run is a result (row with diverged = true), never a crash.
 
-`jointsim evaluate` runs the cases in a pool of at most two processes (MuJoCo's callbacks are
-process-global, so each worker builds its own model). Every finished run is appended at once to
-`rows.jsonl` in the output folder; given the same folder again, finished cases are skipped.
-Then `evaluate.csv`, `evaluate.json` and the results table are written.
+`jointsim evaluate` runs the cases in a pool of long-lived worker processes (workers.py; one per
+processor by default; MuJoCo's callbacks are process-global, so each worker builds its own
+model). Every finished run is appended at once to `rows.jsonl` in the output folder; given the
+same folder again, finished cases are skipped. Then `evaluate.csv`, `evaluate.json` and the
+results table are written.
 """
 
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import csv
 import itertools
 import json
 import math
-import multiprocessing
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -31,9 +30,9 @@ from typing import Any
 import numpy as np
 
 from .controllers import CONTROLLERS, build_controller
-from .errors import ScenarioError
+from .errors import EXIT_FAILED, EXIT_OK, OutputError, ScenarioError
 from .metrics import R1_FRACTION, R2_LIMIT_DEG
-from .runs import json_safe, run_bench
+from .runs import check_creatable, json_safe, run_bench
 from .scenario import (
     Scenario,
     build_bench,
@@ -44,6 +43,7 @@ from .scenario import (
 )
 from .simulation import Bench, simulate
 from .tool import SpeedProfile
+from .workers import WorkerPool
 
 CONDITIONS = ("nominal", "model_error", "noise")
 ERROR_PARAMETERS = (("rotor_inertia_kgm2", "J_m"), ("resistance_ohm", "R"),
@@ -179,30 +179,23 @@ def _check_configuration(out_dir: Path, configuration: dict[str, Any]) -> None:
         path.write_text(json.dumps(configuration, indent=2) + "\n")
 
 
-def run_matrix(base: Scenario, cases: Sequence[Case], out_dir: Path, workers: int = 2,
+def run_matrix(base: Scenario, cases: Sequence[Case], out_dir: Path, pool: WorkerPool,
                progress: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Run every case not yet in out_dir/rows.jsonl and return all rows in `cases` order."""
+    """Run every case not yet in out_dir/rows.jsonl in the pool and return all rows in `cases`
+    order. Each row is stored the moment it arrives, so an interruption keeps every finished
+    run."""
     out_dir.mkdir(parents=True, exist_ok=True)
     store = RowStore(out_dir)
     done = store.load()
     todo = [c for c in cases if c.key not in done]
     if len(todo) < len(cases):
         progress(f"  {len(cases) - len(todo)} of {len(cases)} cases already in {store.path}")
-    workers = max(1, min(2, workers, len(todo)))
-    if todo:
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-            futures = {pool.submit(run_case, base, case): case for case in todo}
-            try:
-                for n, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                    row = future.result()
-                    store.append(row)
-                    done[row["key"]] = row
-                    progress(f"  [{n + len(cases) - len(todo)}/{len(cases)}] {row['key']}: "
-                             f"{_outcome(row)}")
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
+    finished = len(cases) - len(todo)
+    for _, row in pool.imap_unordered(run_case, [(base, case) for case in todo]):
+        store.append(row)
+        done[row["key"]] = row
+        finished += 1
+        progress(f"  [{finished}/{len(cases)}] {row['key']}: {_outcome(row)}")
     return [done[c.key] for c in cases]
 
 
@@ -430,8 +423,8 @@ def _rate(text: str) -> float:
         value = float(text.rstrip("k")) * scale
     except ValueError:
         raise ScenarioError(f"--rates: {text!r} is not a rate (e.g. 20k or 20000)") from None
-    if value <= 0:
-        raise ScenarioError(f"--rates: {text!r} must be > 0")
+    if not (math.isfinite(value) and value > 0):
+        raise ScenarioError(f"--rates: {text!r} must be a finite rate > 0 Hz")
     return value
 
 
@@ -444,38 +437,15 @@ def _names(text: str, allowed: Sequence[str], option: str) -> list[str]:
     return names
 
 
-def add_command(commands: argparse._SubParsersAction) -> None:
-    """`jointsim evaluate` and `jointsim torque-step`."""
-    ev = commands.add_parser("evaluate", help="the study's evaluation matrix of controllers")
-    ev.add_argument("scenario", nargs="?", default=None, help="base scenario TOML")
-    ev.add_argument("--set", dest="overrides", action="append", default=[],
-                    metavar="SECTION.KEY=VALUE", help="override one base-scenario value")
-    ev.add_argument("--controllers", default="pid,ff,ff_current,lqg")
-    ev.add_argument("--joints", default="hard,soft")
-    ev.add_argument("--rates", default="10k,20k", help="control rates, e.g. 10k,20k")
-    ev.add_argument("--delays", default=None, help="0, 1 or 0,1 (default: the scenario's)")
-    ev.add_argument("--conditions", default=",".join(CONDITIONS))
-    ev.add_argument("--corners", type=int, default=len(CORNERS),
-                    help=f"how many of the {len(CORNERS)} model-error corners")
-    ev.add_argument("--seeds", type=int, default=5, help="noise seeds 0..N-1")
-    ev.add_argument("--workers", type=int, default=2, help="processes (at most 2)")
-    ev.add_argument("--no-torque-step", dest="torque_step", action="store_false",
-                    help="skip the torque-step check")
-    ev.add_argument("--out", type=Path, default=Path("runs/evaluate"),
-                    help="output folder; given again, finished cases are kept")
-    ev.set_defaults(handler=cmd_evaluate)
-    st = commands.add_parser("torque-step", help="the motor check: tool held, torque stepped")
-    st.add_argument("scenario", nargs="?", default=None, help="scenario TOML")
-    st.add_argument("--set", dest="overrides", action="append", default=[],
-                    metavar="SECTION.KEY=VALUE", help="override one scenario value")
-    st.add_argument("--controller", default=None)
-    st.add_argument("--from", dest="from_Nm", type=float, default=0.0, help="Nm before")
-    st.add_argument("--to", dest="to_Nm", type=float, default=50.0, help="Nm after")
-    st.add_argument("--duration", type=float, default=0.05, help="simulated s")
-    st.set_defaults(handler=cmd_torque_step)
+STEP_TORQUE_LIMIT_NM = 1000.0
+"""|--from|, |--to| of the torque step: far beyond any bench, and keeps nan/inf out (Nm)."""
 
 
 def _step_settings(from_Nm: float, to_Nm: float, duration_s: float) -> StepSettings:
+    for option, value in (("--from", from_Nm), ("--to", to_Nm)):
+        if not (math.isfinite(value) and abs(value) <= STEP_TORQUE_LIMIT_NM):
+            raise ScenarioError(f"torque-step: {option} {value:g} Nm must be a number in "
+                                f"[-{STEP_TORQUE_LIMIT_NM:g}, {STEP_TORQUE_LIMIT_NM:g}] Nm")
     if from_Nm == to_Nm:
         raise ScenarioError("torque-step: --from and --to must differ")
     if not 0.01 <= duration_s <= 10.0:
@@ -484,47 +454,75 @@ def _step_settings(from_Nm: float, to_Nm: float, duration_s: float) -> StepSetti
 
 
 def cmd_torque_step(args: argparse.Namespace) -> int:
+    settings = _step_settings(args.from_Nm, args.to_Nm, args.duration)
     scenario = load_scenario(args.scenario,
                              shortcut_overrides(controller=args.controller) + args.overrides)
-    result = run_torque_step(scenario, _step_settings(args.from_Nm, args.to_Nm, args.duration))
+    result = run_torque_step(scenario, settings)
     print(step_table([result]))
-    return 0 if result["status"] == "completed" else 1
+    return EXIT_OK if result["status"] == "completed" else EXIT_FAILED
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    base = load_scenario(args.scenario, args.overrides)
+def check_evaluation_folder(out: Path) -> None:
+    """Refuse, before any run, an --out that is a file, cannot be created, or is a non-empty
+    folder that holds no evaluation (rows would be mixed into someone else's files)."""
+    check_creatable(out, "--out")
+    if out.is_dir() and any(out.iterdir()) and not (out / "configuration.json").is_file():
+        raise OutputError(f"{out}: folder is not empty and holds no evaluation "
+                          f"(no configuration.json); choose an empty or new --out folder")
+
+
+def _matrix_options(args: argparse.Namespace, base: Scenario) -> list[Any]:
+    """[controllers, joints, rates, delays, conditions, corners, seeds], validated."""
     controllers = _names(args.controllers, list(CONTROLLERS), "--controllers")
     joints = _names(args.joints, ("hard", "soft", "stiffest", "custom"), "--joints")
     conditions = _names(args.conditions, CONDITIONS, "--conditions")
     rates = [_rate(r) for r in args.rates.split(",") if r.strip()]
     delays = [base.run.delay_samples] if args.delays is None else \
         [int(d) for d in _names(args.delays, ("0", "1"), "--delays")]
-    if not 0 <= args.corners <= len(CORNERS) or args.seeds < 0 or args.workers < 1:
+    if not 0 <= args.corners <= len(CORNERS) or args.seeds < 0 or \
+            (args.workers is not None and args.workers < 1):
         raise ScenarioError(f"--corners must be in [0, {len(CORNERS)}], --seeds >= 0, "
                             f"--workers >= 1")
-    cases = build_matrix(controllers, joints, rates, delays, conditions, args.corners,
-                         args.seeds)
+    return [controllers, joints, rates, delays, conditions, args.corners, args.seeds]
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .workers import default_workers
+
+    base = load_scenario(args.scenario, args.overrides)
+    options = _matrix_options(args, base)
+    controllers, _, rates, delays = options[:4]
+    cases = build_matrix(*options)
     if not cases:
         raise ScenarioError("evaluate: the options leave no case to run")
     for case in cases[:: max(1, len(cases) // len(controllers))]:
         case_scenario(base, case)  # refuse a bad combination before starting the pool
     out: Path = args.out
+    check_evaluation_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_configuration(out, {"scenario": resolved_toml(base), "cases": len(cases),
-                               "options": [controllers, joints, rates, delays, conditions,
-                                           args.corners, args.seeds, args.torque_step]})
-    print(f"jointsim evaluate: {len(cases)} runs into {out}")
-    rows = run_matrix(base, cases, out, args.workers)
-    summary = worst_cases(rows)
-    steps = []
-    if args.torque_step:
-        settings = StepSettings()
-        steps = [_step_case(base, name, rate, delay, settings)
+                               "options": options + [args.torque_step]})
+    workers = min(args.workers or default_workers(), len(cases))
+    print(f"jointsim evaluate: {len(cases)} runs into {out} on {workers} worker process"
+          f"{'es' if workers > 1 else ''}", flush=True)
+    settings = StepSettings()
+    step_args = [(base, name, rate, delay, settings)
                  for name, rate, delay in itertools.product(controllers, rates, delays)]
+    try:
+        with WorkerPool(workers) as pool:
+            rows = run_matrix(base, cases, out, pool)
+            steps = [] if not args.torque_step else \
+                [step for _, step in sorted(pool.imap_unordered(_step_case, step_args))]
+    except KeyboardInterrupt:  # the workers are already gone (the pool ends them on exit)
+        kept = len(RowStore(out).load())
+        print(f"jointsim evaluate: interrupted; {kept} of {len(cases)} runs kept in "
+              f"{out / 'rows.jsonl'} (the same command resumes)", flush=True)
+        raise
+    summary = worst_cases(rows)
     paths = write_results(rows, summary, steps, out)
     print(results_table(summary, base.joint.final_target_Nm))
     print(ranking(summary))
     if steps:
         print(step_table(steps))
     print(f"  wrote {', '.join(str(p) for p in paths)}")
-    return 0
+    return EXIT_OK

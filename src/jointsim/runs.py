@@ -2,13 +2,17 @@
 the rerun recording run.rrd (see recording.py).
 
 Files are written whatever the run's outcome, so a run that diverged or was interrupted still
-leaves what it produced.
+leaves what it produced. Output locations are checked before anything is simulated
+(`check_run_folder`): a run folder holds one run, never a mix of two.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from .errors import OutputError
 from .metrics import compute_metrics
-from .scenario import Scenario, build_bench, resolved_toml
+from .scenario import Scenario, build_bench, resolved_toml, run_label
 from .simulation import Bench, Listener, simulate
 from .trace import Trace
 
@@ -52,15 +57,68 @@ def run_bench(scenario: Scenario, bench: Bench, listener: Listener | None = None
     return RunResult(scenario, bench, trace, metrics)
 
 
+RUN_FILES = ("scenario.toml", "trace.csv", "metrics.json", "run.rrd")
+"""Every file a run writes into its folder (the last is recording.RRD_NAME)."""
+
+
 def default_out_dir(scenario: Scenario, root: Path = Path("runs")) -> Path:
-    """runs/<scenario>-<YYYYmmdd-HHMMSS>[-N], never an existing folder."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    candidate = root / f"{scenario.name}-{stamp}"
-    n = 1
+    """runs/<scenario>-<joint>-<controller>-<rate>-<YYYYmmdd-HHMMSS>[-N], never an existing
+    folder."""
+    stem = f"{run_label(scenario)}-{time.strftime('%Y%m%d-%H%M%S')}"
+    candidate, n = root / stem, 1
     while candidate.exists():
         n += 1
-        candidate = root / f"{scenario.name}-{stamp}-{n}"
+        candidate = root / f"{stem}-{n}"
     return candidate
+
+
+def check_creatable(path: Path, option: str = "--out") -> None:
+    """Refuse an output folder that is an existing file or cannot be created or written into,
+    leaving nothing behind: the folders missing on its way are created and removed again, and
+    a probe file is written and removed (permission bits alone say nothing for root or for
+    /proc-like file systems)."""
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: {option} is an existing file, not a folder")
+    missing = []
+    existing = path
+    while not existing.exists():
+        missing.append(existing)
+        existing = existing.parent
+    if not existing.is_dir():
+        raise OutputError(f"{path}: cannot create {option}: {existing} is a file")
+    try:
+        for folder in reversed(missing):
+            folder.mkdir()
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".jointsim-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        what = "write into" if not missing else "create"
+        raise OutputError(f"{path}: cannot {what} {option}: {exc.strerror}") from None
+    finally:
+        for folder in missing:
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+
+
+def check_run_folder(out_dir: Path, force: bool) -> None:
+    """Before simulating: `out_dir` can take this run's files. A non-empty folder is refused
+    unless `force` (then `clear_run_folder` removes the earlier run's files from it)."""
+    check_creatable(out_dir)
+    if out_dir.is_dir() and not force:
+        entries = sorted(p.name for p in out_dir.iterdir())
+        if entries:
+            raise OutputError(f"{out_dir}: --out folder is not empty ({', '.join(entries[:3])}"
+                              f"{', ...' if len(entries) > 3 else ''}); choose another folder "
+                              f"or give --force to replace the run in it")
+
+
+def clear_run_folder(out_dir: Path) -> None:
+    """Remove the files a run writes (RUN_FILES) from `out_dir`, and nothing else."""
+    for name in RUN_FILES:
+        path = out_dir / name
+        if path.is_file() or path.is_symlink():
+            path.unlink()
 
 
 def json_safe(value: Any) -> Any:
@@ -80,7 +138,10 @@ def write_metrics(path: Path, metrics: dict[str, Any]) -> None:
 def write_run(result: RunResult, out_dir: Path, rrd: bool = True) -> list[Path]:
     """Write the run's files into `out_dir` (created) and return their paths; `rrd`: also the
     rerun recording run.rrd (off when a live session already wrote it, or with --no-rrd)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{out_dir}: cannot create the run folder: {exc.strerror}") from None
     paths = [out_dir / "scenario.toml", out_dir / "trace.csv", out_dir / "metrics.json"]
     paths[0].write_text(resolved_toml(result.scenario))
     result.trace.write_csv(paths[1])

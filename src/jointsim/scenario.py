@@ -2,11 +2,14 @@
 
     [model]       drivetrain = "../test_joint.xml"    (relative to the scenario file)
     [joint]       JointSettings       [tool]    ToolSettings
-    [controller]  name = "pid", and the parameters of that controller in [controller.pid]
+    [controller]  name = "lqg" (the default), and that controller's parameters in [controller.lqg]
     [sensors]     SensorSettings      [run]     RunSettings
 
 Every key is checked: unknown keys, wrong types and out-of-range values are errors naming the
-file, the section and the key. `resolved_toml` writes the scenario back with every default filled.
+file, the section and the key; a value given on the command line (--set, --joint, ...) is blamed
+on the command line, not on the file. A path given on the command line is relative to the current
+directory, a path in a file relative to that file. `resolved_toml` writes the scenario back with
+every default filled.
 """
 
 from __future__ import annotations
@@ -21,17 +24,24 @@ import numpy as np
 
 from .controllers import CONTROLLERS, DesignContext, build_controller
 from .drivetrain import load_drivetrain
-from .errors import DesignError, ScenarioError
+from .errors import DesignError, ProfileError, ScenarioError
 from .params import from_mapping, to_mapping
-from .screw import JointSettings, build_joint
+from .screw import JointLaw, JointSettings, build_joint
 from .sensors import SensorModel, SensorSettings
 from .simulation import Bench, RunSettings
-from .tool import ToolSettings, two_stage_profile
+from .tool import SpeedProfile, ToolSettings, two_stage_profile
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 DEFAULT_SCENARIO = MODELS_DIR / "scenarios" / "two_stage_hard.toml"
 SECTIONS = {"joint": JointSettings, "tool": ToolSettings, "sensors": SensorSettings,
             "run": RunSettings}
+DEFAULT_CONTROLLER = "lqg"
+JOINT_SCENARIOS = {"stiffest": MODELS_DIR / "scenarios" / "two_stage_stiffest.toml"}
+"""Shipped scenarios whose tool profile fits a named joint the default profile cannot drive."""
+
+Override = str | tuple[str, str]
+"""A command-line override: 'section.key=value' (given as --set), or (origin, 'section.key=value')
+when another option stands for it (e.g. ('--joint soft', 'joint.name="soft"'))."""
 
 
 @dataclass(frozen=True)
@@ -50,12 +60,24 @@ class Scenario:
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
+    if path.is_dir():
+        raise ScenarioError(f"{path}: is a folder, not a scenario file (.toml) or drivetrain "
+                            f"(.xml)")
     if not path.is_file():
         raise ScenarioError(f"{path}: scenario file not found")
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not a text file in UTF-8 (byte {exc.start}: "
+                            f"{exc.reason}); a scenario is a TOML text file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot be read: {exc.strerror}") from None
+
+
+def _origin_and_text(override: Override) -> tuple[str, str]:
+    return override if isinstance(override, tuple) else (f"--set {override}", override)
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
@@ -70,13 +92,16 @@ def _parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    if keys == ["model", "drivetrain"] and isinstance(value, str):
+        value = str(Path(value).resolve())  # given on the command line: relative to the cwd
     return keys, value
 
 
-def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+def apply_overrides(raw: dict[str, Any], overrides: Sequence[Override]) -> dict[str, Any]:
     """A copy of the raw scenario with each --set applied at its dotted path."""
     result = {k: dict(v) if isinstance(v, Mapping) else v for k, v in raw.items()}
-    for text in overrides:
+    for override in overrides:
+        _, text = _origin_and_text(override)
         keys, value = _parse_override(text)
         node = result
         for key in keys[:-1]:
@@ -96,8 +121,9 @@ def _section(raw: Mapping[str, Any], name: str, where: str) -> Mapping[str, Any]
     return value
 
 
-def parse_scenario(raw: Mapping[str, Any], source: Path, base_dir: Path) -> Scenario:
-    """Validate a raw scenario mapping (as read from TOML) into a Scenario."""
+def parse_scenario(raw: Mapping[str, Any], source: Path | str, base_dir: Path) -> Scenario:
+    """Validate a raw scenario mapping (as read from TOML) into a Scenario; `source` names
+    where it came from in messages."""
     where = str(source)
     unknown = sorted(set(raw) - set(SECTIONS) - {"model", "controller", "name"})
     if unknown:
@@ -116,7 +142,7 @@ def parse_scenario(raw: Mapping[str, Any], source: Path, base_dir: Path) -> Scen
     _check_consistency(sections, where)
     return Scenario(
         source=where,
-        name=str(raw.get("name", source.stem)),
+        name=str(raw.get("name", Path(source).stem)),
         drivetrain=(base_dir / drivetrain).resolve(),
         controller=name,
         controller_params=params,
@@ -128,7 +154,7 @@ def _controller_section(section: Mapping[str, Any], where: str) -> tuple[str, An
     """The chosen controller and its parameters. A scenario may carry parameter sections for
     several controllers ([controller.pid], [controller.lqg]); each is validated, `name` picks."""
     section = dict(section)
-    name = section.pop("name", "pid")
+    name = section.pop("name", DEFAULT_CONTROLLER)
     if name not in CONTROLLERS:
         raise ScenarioError(f"{where} [controller]: 'name' = {name!r} is not allowed; it must be "
                             f"one of {', '.join(CONTROLLERS)}")
@@ -147,12 +173,13 @@ def _controller_section(section: Mapping[str, Any], where: str) -> tuple[str, An
 
 
 def shortcut_overrides(joint: str | None = None, controller: str | None = None,
-                       seed: int | None = None) -> list[str]:
-    """The CLI's --joint, --controller and --seed as --set overrides (given before the user's
-    own --set, so that `--controller lqg --set controller.lqg.x=...` works)."""
-    values = {"joint.name": joint, "controller.name": controller, "run.seed": seed}
-    return [f"{key}={value!r}".replace("'", '"') for key, value in values.items()
-            if value is not None]
+                       seed: int | None = None) -> list[Override]:
+    """The CLI's --joint, --controller and --seed as overrides (given before the user's own
+    --set, so that `--controller lqg --set controller.lqg.x=...` works), each with its option."""
+    values = {"joint": ("joint.name", joint), "controller": ("controller.name", controller),
+              "seed": ("run.seed", seed)}
+    return [(f"--{option} {value}", f"{key}={value!r}".replace("'", '"'))
+            for option, (key, value) in values.items() if value is not None]
 
 
 def _check_consistency(sections: Mapping[str, Any], where: str) -> None:
@@ -164,19 +191,47 @@ def _check_consistency(sections: Mapping[str, Any], where: str) -> None:
         raise ScenarioError(f"{where} {exc}") from None
 
 
-def load_scenario(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Scenario:
+def load_scenario(path: str | Path | None = None, overrides: Sequence[Override] = ()
+                  ) -> Scenario:
     """Load a scenario TOML (default: two_stage_hard), or a drivetrain MJCF with the default
-    scenario's settings, and apply --set overrides."""
+    scenario's settings, and apply command-line overrides."""
     path = DEFAULT_SCENARIO if path is None else Path(path)
     if path.suffix.lower() == ".xml":
+        if not path.is_file():
+            raise ScenarioError(f"{path}: drivetrain file not found")
         raw = _read_toml(DEFAULT_SCENARIO)
         raw["model"] = {"drivetrain": str(path.resolve())}
         raw["name"] = path.stem
         source = path
     else:
         raw, source = _read_toml(path), path
-    raw = apply_overrides(raw, overrides)
-    return parse_scenario(raw, source, path.resolve().parent)
+    try:
+        return parse_scenario(apply_overrides(raw, overrides), source, path.resolve().parent)
+    except ScenarioError as exc:
+        raise _blame_command_line(exc, raw, overrides, source, path.resolve().parent) from None
+
+
+def _blame_command_line(error: ScenarioError, raw: dict[str, Any],
+                        overrides: Sequence[Override], source: Path, base_dir: Path
+                        ) -> ScenarioError:
+    """The error with the override that caused it named instead of the file: the first
+    override after which the scenario no longer parses (the file itself parses alone)."""
+    if not overrides:
+        return error
+    try:
+        parse_scenario(raw, source, base_dir)
+    except ScenarioError:
+        return error  # the file is at fault by itself
+    for n in range(1, len(overrides) + 1):
+        origin, _ = _origin_and_text(overrides[n - 1])
+        try:
+            parse_scenario(apply_overrides(raw, overrides[:n]), origin, base_dir)
+        except ScenarioError as exc:
+            message = str(exc)
+            if message.startswith(origin):
+                message = f"command line {message}"
+            return ScenarioError(message)
+    return error
 
 
 def with_choices(scenario: Scenario, joint: str | None = None, controller: str | None = None,
@@ -229,13 +284,42 @@ def resolved_toml(scenario: Scenario) -> str:
     return to_toml(scenario_mapping(scenario))
 
 
+def tool_profile(scenario: Scenario, law: JointLaw) -> SpeedProfile:
+    """The scenario's two-stage profile; refused for a joint it cannot drive, with the shipped
+    scenario that can when there is one."""
+    try:
+        return two_stage_profile(scenario.tool, law, scenario.joint.first_target_Nm,
+                                 scenario.joint.final_target_Nm)
+    except ProfileError as exc:
+        fitting = JOINT_SCENARIOS.get(scenario.joint.name)
+        if fitting is None or Path(scenario.source).resolve() == fitting:
+            raise
+        raise ProfileError(f"{exc}; the shipped scenario {_shown(fitting)} has a slower tool "
+                           f"profile that fits joint '{scenario.joint.name}'") from None
+
+
+def _shown(path: Path) -> str:
+    """`path` relative to the current directory when it is below it (shorter to read)."""
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+def run_label(scenario: Scenario) -> str:
+    """What a run is: scenario, joint, controller and control rate, e.g.
+    'two_stage_hard-soft-pid-20kHz' (folder names, summaries, recordings)."""
+    rate = scenario.run.control_rate_Hz
+    rate_text = f"{rate / 1e3:g}kHz" if rate >= 1e3 else f"{rate:g}Hz"
+    return f"{scenario.name}-{scenario.joint.name}-{scenario.controller}-{rate_text}"
+
+
 def build_bench(scenario: Scenario) -> Bench:
     """Turn a validated scenario into a ready-to-run Bench (model compiled, profile solved,
     controller designed from the drivetrain's own parameters)."""
     train = load_drivetrain(scenario.drivetrain)
     law = build_joint(scenario.joint)
-    profile = two_stage_profile(scenario.tool, law, scenario.joint.first_target_Nm,
-                                scenario.joint.final_target_Nm)
+    profile = tool_profile(scenario, law)
     run = scenario.run
     context = DesignContext(plant=train.parameters(), law=law,
                             screw_inertia_kgm2=scenario.joint.screw_inertia_kgm2,

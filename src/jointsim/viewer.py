@@ -1,38 +1,48 @@
 """Viewing recordings: the rerun viewer on the loopback address, live streaming of a run, and
-the `jointsim view` / `jointsim compare` commands. What is logged lives in recording.py."""
+the `jointsim view` / `jointsim compare` commands. What is logged lives in recording.py.
+
+Everything is checked before a run starts or a viewer is launched (a display for a window, free
+ports for a server, a listening viewer for --connect); a server jointsim starts ends with it
+(Ctrl-C, SIGTERM, or the parent-death signal if jointsim is killed). rerun itself is imported
+only when something is streamed or read.
+"""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import re
 import shutil
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+from urllib.parse import quote, urlparse
 
-import rerun as rr
+from .errors import JointsimError
+from .workers import set_parent_death_signal
 
-from .recording import (
-    RRD_NAME,
-    RecordingError,
-    RunRecorder,
-    compare_runs,
-    new_stream,
-    rrd_of,
-    run_blueprint,
-)
-from .simulation import Bench
-from .trace import Trace
+if TYPE_CHECKING:
+    import rerun as rr
+
+    from .recording import RunRecorder
+    from .simulation import Bench
+    from .trace import Trace
+
 
 LOOPBACK = "127.0.0.1"
 VIEWER_PORT = 9876
 WEB_VIEWER_PORT = 9090
+
+
+class ViewerError(JointsimError):
+    """No display, a busy port, no viewer to connect to, a file that is not a recording."""
 
 
 def rerun_command() -> list[str]:
@@ -49,7 +59,7 @@ def rerun_command() -> list[str]:
             return [str(binary)]
     exe = shutil.which("rerun")
     if exe is None:
-        raise RecordingError("the rerun viewer is not installed (it ships with rerun-sdk)")
+        raise ViewerError("the rerun viewer is not installed (it ships with rerun-sdk)")
     return [exe]
 
 
@@ -64,6 +74,13 @@ def viewer_command(target: str | None = None, serve: bool = False, port: int = V
     return cmd
 
 
+def web_address(web_port: int = WEB_VIEWER_PORT, port: int = VIEWER_PORT) -> str:
+    """The web viewer page that opens what the viewer on `port` holds (the bare page shows
+    rerun's welcome screen, not the recording)."""
+    data = f"rerun+http://{LOOPBACK}:{port}/proxy"
+    return f"http://{LOOPBACK}:{web_port}/?url={quote(data, safe='')}"
+
+
 def grpc_url(address: str) -> str:
     """A viewer address: a port, HOST:PORT or a rerun+http(s):// / rerun:// URL."""
     address = address.strip()
@@ -73,43 +90,82 @@ def grpc_url(address: str) -> str:
         return f"rerun+http://{address}/proxy"
     if re.match(r"rerun(\+https?)?://", address):
         return address
+    from .recording import RecordingError
+
     raise RecordingError(f"--connect {address!r}: expected a port, HOST:PORT or a "
                          f"rerun+http://HOST:PORT/proxy URL")
 
 
-def _port_open(port: int) -> bool:
+def _port_open(port: int, host: str = LOOPBACK) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.settimeout(0.2)
-        return s.connect_ex((LOOPBACK, port)) == 0
+        s.settimeout(0.5)
+        try:
+            return s.connect_ex((host, port)) == 0
+        except OSError:  # an unknown host name
+            return False
+
+
+def _require_free(port: int, option: str) -> None:
+    if _port_open(port):
+        raise ViewerError(f"port {port} on {LOOPBACK} is in use (another viewer?); stop it "
+                          f"or choose another {option}")
+
+
+def require_display() -> None:
+    """A native viewer window needs a display; on Linux that is $DISPLAY or $WAYLAND_DISPLAY."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                 or os.environ.get("WAYLAND_DISPLAY")):
+        raise ViewerError("no display for a viewer window (DISPLAY and WAYLAND_DISPLAY are "
+                          "unset); use `jointsim view --serve RUN` (or `run --serve`) and open "
+                          "the printed address in a browser")
 
 
 def _wait_for_port(port: int, process: subprocess.Popen, timeout_s: float = 15.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not _port_open(port):
         if process.poll() is not None or time.monotonic() > deadline:
-            raise RecordingError(f"the rerun viewer did not start on {LOOPBACK}:{port} "
-                                 f"(command: {' '.join(process.args)})")
+            raise ViewerError(f"the rerun viewer did not start on {LOOPBACK}:{port} "
+                              f"(command: {' '.join(process.args)})")
         time.sleep(0.1)
+
+
+def _dies_with_us() -> None:
+    """preexec_fn of a server jointsim owns: it gets SIGTERM if jointsim is killed."""
+    set_parent_death_signal(signal.SIGTERM)
 
 
 def start_viewer(serve: bool, port: int = VIEWER_PORT, web_port: int = WEB_VIEWER_PORT,
                  target: str | None = None, detach: bool = False) -> subprocess.Popen | None:
-    """Start a rerun viewer on the loopback address and wait until it listens; None if one is
-    already listening on `port` (then it is reused, as rerun's own spawn does)."""
-    if target is None and _port_open(port):
+    """Start a rerun viewer on the loopback address and wait until it listens; None if a
+    window-only viewer is already listening on `port` (then it is reused, as rerun's own spawn
+    does). A detached viewer (a window) outlives jointsim; a server does not."""
+    if target is None and not serve and _port_open(port):
         return None
     cmd = viewer_command(target, serve, port, web_port)
     try:
-        process = subprocess.Popen(cmd, start_new_session=detach, stdin=subprocess.DEVNULL)
+        process = subprocess.Popen(cmd, start_new_session=detach, stdin=subprocess.DEVNULL,
+                                   preexec_fn=None if detach else _dies_with_us)
     except OSError as exc:
-        raise RecordingError(f"cannot start the rerun viewer ({' '.join(cmd)}): {exc}") from None
-    if target is None:
-        _wait_for_port(port, process)
+        raise ViewerError(f"cannot start the rerun viewer ({' '.join(cmd)}): {exc}") from None
+    listening = (port, web_port) if serve else (port,) if target is None else ()
+    try:
+        for open_port in listening:
+            _wait_for_port(open_port, process)
+    except BaseException:
+        stop_process(process)
+        raise
     return process
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+def stop_process(process: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """Terminate `process` (kill it if it does not go within `timeout_s`) and reap it."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=timeout_s)
 
 
 class LiveSession:
@@ -126,7 +182,27 @@ class LiveSession:
         self.recorder: RunRecorder | None = None
         self.rec: rr.RecordingStream | None = None
 
+    def check(self) -> None:
+        """Refuse, before simulating, what would fail later: no viewer at --connect's address,
+        no display for --spawn, a busy port for --serve."""
+        if self.connect:
+            url = urlparse(grpc_url(self.connect).replace("rerun+", "", 1))
+            port = url.port or VIEWER_PORT
+            if not _port_open(port, url.hostname or LOOPBACK):
+                raise ViewerError(f"--connect {self.connect}: no rerun viewer listening at "
+                                  f"{url.hostname}:{port}; start one (e.g. `rerun --bind "
+                                  f"{LOOPBACK}`) or leave out --connect")
+        elif self.spawn:
+            require_display()
+        elif self.serve:
+            _require_free(VIEWER_PORT, "port (a viewer already serves there)")
+            _require_free(WEB_VIEWER_PORT, "port (a web viewer already serves there)")
+
     def __enter__(self) -> LiveSession:
+        import rerun as rr
+
+        from .recording import new_stream, run_blueprint
+
         if self.connect:
             url = grpc_url(self.connect)
         else:
@@ -141,7 +217,9 @@ class LiveSession:
         return self
 
     def stream(self, final_target_Nm: float) -> Callable[[Bench], RunRecorder]:
-        """What `run_scenario` calls with the built bench to get the live listener."""
+        """What the run calls with the built bench to get the live listener."""
+        from .recording import RecordingError, RunRecorder, run_blueprint
+
         def listener_for(bench: Bench) -> RunRecorder:
             if self.rec is None:
                 raise RecordingError("the live session is not open")
@@ -158,81 +236,99 @@ class LiveSession:
             self.rec.flush(timeout_sec=30.0)
         return [self.rrd_path] if self.rrd_path is not None else []
 
-    def web_address(self) -> str:
-        return (f"http://{LOOPBACK}:{WEB_VIEWER_PORT}/?url=rerun%2Bhttp%3A%2F%2F{LOOPBACK}"
-                f"%3A{VIEWER_PORT}%2Fproxy")
-
     def wait_while_serving(self) -> None:
-        """With --serve, keep the web viewer up until Ctrl-C."""
+        """With --serve, keep the web viewer up until Ctrl-C (or SIGTERM)."""
         if not (self.serve and self.process is not None):
             return
-        print(f"  web viewer: {self.web_address()}  (Ctrl-C to stop)", flush=True)
-        previous = signal.signal(signal.SIGTERM, _interrupt)  # a kill stops the server too
-        try:
-            with contextlib.suppress(KeyboardInterrupt):
-                self.process.wait()
-        finally:
-            signal.signal(signal.SIGTERM, previous)
+        print(f"  web viewer: {web_address()}  (Ctrl-C to stop)", flush=True)
+        with contextlib.suppress(KeyboardInterrupt):
+            self.process.wait()
 
     def __exit__(self, *exc: object) -> None:
         if self.rec is not None:
             self.rec.disconnect()
-        if self.serve and self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.process.wait(timeout=5)
-
-
-def add_run_arguments(run: argparse.ArgumentParser) -> None:
-    """The recording flags of `jointsim run`."""
-    run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
-    live = run.add_mutually_exclusive_group()
-    live.add_argument("--spawn", action="store_true",
-                      help="open the rerun viewer and stream to it while the run goes on")
-    live.add_argument("--serve", action="store_true",
-                      help=f"serve the rerun web viewer on {LOOPBACK} and stream to it")
-    live.add_argument("--connect", metavar="ADDR", default=None,
-                      help="stream to a running viewer: PORT, HOST:PORT or rerun+http:// URL")
+        if self.serve and self.process is not None:
+            stop_process(self.process)
 
 
 def live_session(args: argparse.Namespace, name: str, out_dir: Path) -> LiveSession | None:
     """The live session the `run` flags ask for, or None."""
     if not (args.spawn or args.serve or args.connect):
         return None
-    rrd = None if args.no_rrd else out_dir / RRD_NAME
+    rrd = None if args.no_rrd else out_dir / "run.rrd"
     return LiveSession(name, rrd, spawn=args.spawn, serve=args.serve, connect=args.connect)
 
 
 # --------------------------------------------------------------------------- commands
 
+def recording_path(path: Path) -> Path:
+    """The .rrd of a run folder or an .rrd file; anything else is refused before rerun sees
+    it."""
+    from .recording import rrd_of
+
+    if path.is_file() and path.suffix.lower() != ".rrd":
+        raise ViewerError(f"{path}: not a recording; give a run folder or an .rrd file")
+    return rrd_of(path)
+
+
 def cmd_view(args: argparse.Namespace) -> int:
-    rrd = rrd_of(Path(args.path))
-    cmd = viewer_command(str(rrd), serve=args.serve, port=args.port)
+    rrd = recording_path(Path(args.path))
     if args.serve:
-        print(f"jointsim view: web viewer on http://{LOOPBACK}:{WEB_VIEWER_PORT} "
-              f"(Ctrl-C to stop)", flush=True)
+        if args.port == args.web_port:
+            raise ViewerError("--port and --web-port must differ")
+        _require_free(args.port, "--port")
+        _require_free(args.web_port, "--web-port")
+    else:
+        require_display()
+    process = start_viewer(args.serve, args.port, args.web_port, target=str(rrd))
     try:
-        return subprocess.call(cmd)
-    except OSError as exc:
-        raise RecordingError(f"cannot start the rerun viewer ({' '.join(cmd)}): {exc}") from None
+        if args.serve:
+            print(f"jointsim view: web viewer on {web_address(args.web_port, args.port)}  "
+                  f"(Ctrl-C to stop)", flush=True)
+        return process.wait()
+    finally:
+        stop_process(process)
+
+
+def _metrics_of(path: Path) -> dict[str, Any]:
+    """metrics.json of a run folder, or beside an .rrd file; {} if there is none."""
+    folder = path if path.is_dir() else path.parent
+    try:
+        return json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def comparison_table(labels: list[str], paths: list[Path]) -> str:
+    """One line per run: max error after snug, R1, R2 (from each run's metrics.json)."""
+    width = max(len(label) for label in labels + ["run"])
+    lines = [f"  {'run':<{width}}  {'max err Nm':>10}  {'R1':>4}  {'R2':>4}  status"]
+    for label, path in zip(labels, paths, strict=True):
+        m = _metrics_of(path)
+        error = m.get("max_torque_error_after_snug_Nm")
+        done = m.get("status") == "completed"
+
+        def verdict(key: str, m: dict = m, done: bool = done) -> str:
+            return ("pass" if m[key] else "FAIL") if done and key in m else "-"
+        lines.append(f"  {label:<{width}}  {'-' if error is None else f'{error:.3f}':>10}  "
+                     f"{verdict('R1_pass'):>4}  {verdict('R2_pass'):>4}  "
+                     f"{m.get('status', 'no metrics.json')}")
+    return "\n".join(lines)
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    labels = compare_runs([Path(p) for p in args.runs], args.out)
-    print(f"jointsim compare: wrote {args.out} with runs {', '.join(labels)}")
+    from .recording import compare_runs
+
+    paths = [Path(p) for p in args.runs]
+    for path in paths:
+        recording_path(path)  # every input is a recording before anything is written
+    out: Path = args.out
+    if out.is_dir():
+        raise ViewerError(f"{out}: --out is a folder; give the comparison .rrd file to write")
+    from .runs import check_creatable
+
+    check_creatable(out.parent, "--out's folder")
+    labels = compare_runs(paths, out)
+    print(f"jointsim compare: wrote {out} with runs {', '.join(labels)}")
+    print(comparison_table(labels, paths))
     return 0
-
-
-def add_command(commands: Any) -> None:
-    """`jointsim view PATH` and `jointsim compare RUN... --out FILE.rrd`."""
-    view = commands.add_parser("view", help="open a run folder or .rrd in the rerun viewer")
-    view.add_argument("path", help="run folder (with run.rrd) or .rrd file")
-    view.add_argument("--serve", action="store_true",
-                      help=f"serve the web viewer on {LOOPBACK} instead of opening a window")
-    view.add_argument("--port", type=int, default=VIEWER_PORT, help="viewer port (loopback)")
-    view.set_defaults(handler=cmd_view)
-    compare = commands.add_parser(
-        "compare", help="put several runs into one recording, each under its own prefix")
-    compare.add_argument("runs", nargs="+", help="run folders (with run.rrd) or .rrd files")
-    compare.add_argument("--out", type=Path, required=True, help="the comparison .rrd to write")
-    compare.set_defaults(handler=cmd_compare)
