@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import mujoco
 import numpy as np
 
@@ -26,6 +26,9 @@ from .circuit import ArmatureCircuit
 from .drivetrain import Drivetrain, mass_matrix, read_parameters, stiffness_matrix
 from .drivetrain import tendon_coefficients as _coefficients
 from .errors import ModelError
+
+if TYPE_CHECKING:
+    import control
 
 OUTPUTS = ("current_A", "motor_angle_rad", "motor_speed_rad_s", "spring_torque_Nm",
            "tool_torque_Nm")
@@ -145,6 +148,8 @@ def held_tool_system(train: Drivetrain, tool_torque_Nm: float = 0.0) -> control.
     with callbacks.installed(act_dyn=callbacks.circuit_dynamics(train.motor_actuator, circuit)):
         A, B = _jacobians(dynamics, n_states, scales, plant.voltage_limit_V)
     states = [f"q_{j}_rad" for j in names] + [f"w_{j}_rad_s" for j in names] + ["i_A"]
+    import control  # only for the linear model: importing python-control costs about 1 s
+
     return control.ss(A, B, _outputs(train, n_states), np.zeros((len(OUTPUTS), 1)),
                       states=states, inputs=["voltage_V"], outputs=list(OUTPUTS),
                       name=train.model.names.split(b"\0", 1)[0].decode() or "bench")

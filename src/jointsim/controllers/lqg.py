@@ -24,7 +24,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
 
 from ..params import param
@@ -100,6 +99,8 @@ def lq_gain(plant: JointSidePlant, params: LQGParams, period_s: float) -> np.nda
                  (k_s / p.weight_torque_Nm)**2, 1.0 / p.weight_integral_Nms**2,
                  1.0 / p.weight_voltage_V**2])
     R = np.array([[1.0 / p.weight_voltage_step_V**2]])
+    import control  # only when designing: importing python-control costs about 1 s
+
     K, _, _ = control.dlqr(Aa, Ba, Q, R)
     return np.asarray(K)[0]
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
 import scipy.linalg
 
@@ -134,6 +133,8 @@ def design_estimator(model: LinearModel, period_s: float) -> EstimatorDesign:
     Rd = np.diag(model.measurement_var)
     n = Ad.shape[0]
     # dlqe solves the predictor Riccati equation: P is the a-priori covariance x(k|k-1).
+    import control  # only when designing: importing python-control costs about 1 s
+
     _, P, _ = control.dlqe(Ad, np.eye(n), model.C, Qd, Rd)
     P = np.asarray(P)
     innovation = model.C @ P @ model.C.T + Rd
