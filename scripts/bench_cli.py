@@ -3,7 +3,7 @@ the same run (best of N wall times; the machine may be shared, so compare ratios
 
 1. `jointsim --help` against `python -c "import mujoco, numpy"` (target <= 2x);
 2. the `jointsim run` process against its own simulation loop (metrics.json `wall_time_s`;
-   target <= 2x);
+   target <= 2x), with a cold design cache (first run) and a warm one (design_cache.py);
 3. `jointsim evaluate` runs per minute with 1 and 2 workers on a 40-run matrix (lqg and
    ff_current on hard at 20 kHz: nominal, 16 model-error corners, 3 noise seeds; target: 2
    workers >= 1.8x one).
@@ -61,17 +61,19 @@ def _failing(cmd: list[str], cwd: Path) -> float:
 
 
 def run_process(work: Path, repeat: int) -> None:
+    """The first run designs the controller (cold design cache), the others load it."""
     rows = []
-    for n in range(repeat):
+    for n in range(max(2, repeat)):
         out = work / f"run{n}"
         process_s = wall(JOINTSIM + ["run", "--out", str(out)], work)
         loop_s = json.loads((out / "metrics.json").read_text())["wall_time_s"]
         rows.append((process_s / loop_s, process_s, loop_s))
-    ratio, process_s, loop_s = min(rows)
-    print(f"jointsim run, default scenario with run.rrd (best ratio of {repeat}):")
-    print(f"  process {process_s:.2f} s, simulation loop {loop_s:.2f} s: process = "
-          f"{ratio:.2f} x loop (target <= 2); start-up, design and files "
-          f"{process_s - loop_s:.2f} s")
+    print("jointsim run, default scenario with run.rrd:")
+    for what, (ratio, process_s, loop_s) in (("cold design cache", rows[0]),
+                                             (f"warm, best of {len(rows) - 1}", min(rows[1:]))):
+        print(f"  {what:<22} process {process_s:5.2f} s, loop {loop_s:5.2f} s: process = "
+              f"{ratio:.2f} x loop (target <= 2); start-up, design and files "
+              f"{process_s - loop_s:.2f} s")
 
 
 def evaluate(work: Path, short: bool) -> None:
@@ -100,6 +102,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="jointsim-bench-") as tmp:
         work = Path(tmp)
         os.environ.setdefault("MPLCONFIGDIR", str(work / "mpl"))
+        os.environ["JOINTSIM_CACHE_DIR"] = str(work / "designs")  # starts cold
         startup(work, args.repeat)
         run_process(work, args.repeat)
         if not args.skip_evaluate:

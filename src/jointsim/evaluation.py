@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from .controllers import CONTROLLERS, build_controller
+from .design_cache import cached_controller
 from .errors import EXIT_FAILED, EXIT_OK, OutputError, ScenarioError
 from .metrics import R1_FRACTION, R2_LIMIT_DEG
 from .runs import check_creatable, json_safe, run_bench
@@ -120,7 +121,7 @@ def redesign(bench: Bench, name: str, params: Any, factors: dict[str, float]) ->
     """Give the bench a controller designed with scaled (wrong) plant parameters."""
     context = bench.controller.context
     believed = replace(context, plant=context.plant.scaled(**factors))
-    bench.controller = build_controller(name, params, believed)
+    bench.controller = cached_controller(name, params, believed)
 
 
 def run_case(base: Scenario, case: Case) -> dict[str, Any]:

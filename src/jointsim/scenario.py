@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from .controllers import CONTROLLERS, DesignContext, build_controller
+from .controllers import CONTROLLERS, DesignContext
+from .design_cache import cached_controller
 from .drivetrain import load_drivetrain
 from .errors import DesignError, ProfileError, ScenarioError
 from .params import from_mapping, to_mapping
@@ -325,7 +326,7 @@ def build_bench(scenario: Scenario) -> Bench:
                             screw_inertia_kgm2=scenario.joint.screw_inertia_kgm2,
                             period_s=1.0 / run.control_rate_Hz, delay_samples=run.delay_samples)
     try:
-        controller = build_controller(scenario.controller, scenario.controller_params, context)
+        controller = cached_controller(scenario.controller, scenario.controller_params, context)
     except DesignError as exc:
         raise DesignError(f"{scenario.drivetrain}: controller '{scenario.controller}': {exc}"
                           ) from None

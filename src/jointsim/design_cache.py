@@ -1,0 +1,94 @@
+"""A cache of designed controllers, so that a repeated run does not redo (or import the tools for)
+an expensive design: the `lqg` design needs python-control, whose import alone costs about 1 s.
+
+A designed controller is stored, right after its design and before it has run, as a pickle in the
+user's cache folder (`$XDG_CACHE_HOME/jointsim/designs`, default `~/.cache/jointsim/designs`;
+`JOINTSIM_CACHE_DIR` overrides it, `JOINTSIM_CACHE_DIR=off` turns the cache off), never in the
+working directory. The key is a digest of everything the design reads (controller name, its
+parameters, the whole DesignContext: plant, joint law, period, delay) and of jointsim's own source
+code, so any change of the code or an input is a new design. A run from the cache is bit-identical
+to a run with a fresh design: the object is the same (the simulation resets its state first).
+Anything that goes wrong with the cache (a controller that does not pickle, a full disk, a
+damaged file) only means designing again.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import pickle
+import tempfile
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from .controllers import Controller, DesignContext, build_controller
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def cache_dir() -> Path | None:
+    """Where designs are kept, or None when the cache is off."""
+    chosen = os.environ.get("JOINTSIM_CACHE_DIR")
+    if chosen is not None:
+        return None if chosen.strip().lower() in ("", "off", "0", "none") else Path(chosen)
+    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(root) / "jointsim" / "designs"
+
+
+@cache
+def _code_digest() -> str:
+    """A digest of jointsim's source: designs from other code are never reused."""
+    digest = hashlib.sha256()
+    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+        digest.update(str(path.relative_to(PACKAGE_DIR)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def design_key(name: str, params: Any, context: DesignContext) -> str | None:
+    """The cache key of a design, or None if its inputs cannot be serialised."""
+    try:
+        inputs = pickle.dumps((name, params, context), protocol=4)
+    except Exception:  # noqa: BLE001 - e.g. a lambda torque schedule: just not cached
+        return None
+    return hashlib.sha256(_code_digest().encode() + inputs).hexdigest()
+
+
+def _load(path: Path) -> Controller | None:
+    try:
+        with open(path, "rb") as fh:
+            controller = pickle.load(fh)
+    except Exception:  # noqa: BLE001 - a missing or damaged entry: design again
+        return None
+    return controller if isinstance(controller, Controller) else None
+
+
+def _store(path: Path, controller: Controller) -> None:
+    """Write atomically (workers may store the same design at once)."""
+    with contextlib.suppress(Exception):
+        payload = pickle.dumps(controller, protocol=pickle.HIGHEST_PROTOCOL)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(payload)
+            os.replace(tmp, path)
+        finally:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def cached_controller(name: str, params: Any, context: DesignContext) -> Controller:
+    """build_controller(name, params, context), from the cache when it holds that design."""
+    folder = cache_dir()
+    key = None if folder is None else design_key(name, params, context)
+    if key is None:
+        return build_controller(name, params, context)
+    path = folder / f"{name}-{key[:32]}.pickle"
+    controller = _load(path)
+    if controller is None:
+        controller = build_controller(name, params, context)
+        _store(path, controller)
+    return controller
