@@ -144,14 +144,18 @@ class WorkerPool:
 
     def __enter__(self) -> WorkerPool:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        for _ in range(self.n):
-            process = subprocess.Popen(
-                [sys.executable, "-m", "jointsim.workers", str(os.getpid())],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-            worker = _Worker(process)
-            os.set_blocking(process.stdout.fileno(), False)
-            self.selector.register(process.stdout, selectors.EVENT_READ, worker)
-            self.workers.append(worker)
+        try:
+            for _ in range(self.n):
+                process = subprocess.Popen(
+                    [sys.executable, "-m", "jointsim.workers", str(os.getpid())],
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+                worker = _Worker(process)
+                self.workers.append(worker)
+                os.set_blocking(process.stdout.fileno(), False)
+                self.selector.register(process.stdout, selectors.EVENT_READ, worker)
+        except BaseException:  # e.g. Ctrl-C while starting: end the workers already started
+            self.close()
+            raise
         return self
 
     def __exit__(self, *exc: object) -> None:
