@@ -435,6 +435,30 @@ def test_an_interrupted_run_says_not_evaluated_not_fail():
     assert "FAIL" not in text and 0.0 < t < 0.1
 
 
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@linux_only
+def test_sigterm_of_a_run_ends_it_like_ctrl_c_with_its_files_and_summary(tmp_path):
+    out = tmp_path / "run"
+    proc = start("run", "--no-rrd", "--out", str(out), "--set", "tool.final_hold_s=5.0",
+                 cwd=tmp_path)
+    try:
+        # start-up and design take about 1.5 s of CPU; past 3 s the run is in its loop
+        wait_until(lambda: cpu_seconds(proc.pid) > 3.0, 120, "the simulation loop")
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == EXIT_FAILED, stderr
+    assert "RUN INTERRUPTED" in stdout and "R1 not evaluated (interrupted at t = " in stdout
+    assert "Traceback" not in stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted" and 0.0 < metrics["sim_time_s"] < 5.5
+
+
 # --------------------------------------------------------------- the worker pool
 
 

@@ -9,8 +9,9 @@ killed parent, and its pools cannot be stopped at once. Here:
 - a worker dies with its parent: Linux's parent-death signal (prctl PR_SET_PDEATHSIG, set through
   ctypes) kills it as soon as the parent dies, even by SIGKILL; elsewhere a watchdog thread
   notices that the parent changed and exits;
-- workers ignore Ctrl-C (the terminal sends it to the whole process group); the parent ends them
-  with SIGKILL when it is interrupted, so an interrupt takes well under a second;
+- workers run in their own session, so the terminal's Ctrl-C reaches only the parent (and they
+  ignore SIGINT besides); the parent ends them with SIGKILL when it is interrupted, so an
+  interrupt takes well under a second;
 - tasks and results travel as length-prefixed pickles over the worker's stdin/stdout; each worker
   holds up to `PREFETCH` tasks so it never waits for the parent between two runs.
 """
@@ -148,7 +149,8 @@ class WorkerPool:
             for _ in range(self.n):
                 process = subprocess.Popen(
                     [sys.executable, "-m", "jointsim.workers", str(os.getpid())],
-                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                    start_new_session=True)  # the terminal's Ctrl-C goes to the parent only
                 worker = _Worker(process)
                 self.workers.append(worker)
                 os.set_blocking(process.stdout.fileno(), False)
