@@ -8,7 +8,7 @@ the same run (best of N wall times; the machine may be shared, so compare ratios
    ff_current on hard at 20 kHz: nominal, 16 model-error corners, 3 noise seeds; target: 2
    workers >= 1.8x one).
 
-Usage: python scripts/bench_cli.py [--repeat 3] [--skip-evaluate] [--short]
+Usage: python scripts/bench_cli.py [--repeat 3] [--rounds 2] [--skip-evaluate] [--short]
 (--short: a 0.15 s tightening instead of the default 0.5 s, for a quick look.)
 """
 
@@ -76,26 +76,33 @@ def run_process(work: Path, repeat: int) -> None:
               f"{process_s - loop_s:.2f} s")
 
 
-def evaluate(work: Path, short: bool) -> None:
+def evaluate(work: Path, short: bool, rounds: int) -> None:
+    """1 and 2 workers alternately, `rounds` times each; the best rate of each counts (the
+    machine may be shared: alternating exposes both to the same load)."""
     extra = [arg for item in SHORT for arg in ("--set", item)] if short else []
-    rates = {}
-    for workers in (1, 2):
-        out = work / f"evaluate-{workers}"
-        seconds = wall(JOINTSIM + ["evaluate", *MATRIX, *extra, "--workers", str(workers),
-                                   "--out", str(out)], work)
-        rows = (out / "rows.jsonl").read_text().count("\n")
-        assert rows == MATRIX_RUNS, rows
-        rates[workers] = 60.0 * rows / seconds
-        print(f"  {workers} worker{'s' if workers > 1 else ' '}: {rows} runs in {seconds:6.1f} s "
-              f"= {rates[workers]:6.1f} runs/min (whole command, start-up included)")
-    print(f"  2 workers / 1 worker: {rates[2] / rates[1]:.2f} x (target >= 1.8; "
-          f"{os.cpu_count()} processors here)")
+    rates: dict[int, list[float]] = {1: [], 2: []}
+    for n in range(rounds):
+        for workers in (1, 2):
+            out = work / f"evaluate-{workers}-{n}"
+            seconds = wall(JOINTSIM + ["evaluate", *MATRIX, *extra, "--workers", str(workers),
+                                       "--out", str(out)], work)
+            rows = (out / "rows.jsonl").read_text().count("\n")
+            assert rows == MATRIX_RUNS, rows
+            rates[workers].append(60.0 * rows / seconds)
+            print(f"  {workers} worker{'s' if workers > 1 else ' '}: {rows} runs in "
+                  f"{seconds:6.1f} s = {rates[workers][-1]:6.1f} runs/min (whole command, "
+                  f"start-up included)", flush=True)
+    one, two = max(rates[1]), max(rates[2])
+    print(f"  best: 1 worker {one:.1f} runs/min, 2 workers {two:.1f} runs/min: 2 workers / 1 "
+          f"worker = {two / one:.2f} x (target >= 1.8; {os.cpu_count()} processors here)")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--skip-evaluate", action="store_true")
+    parser.add_argument("--rounds", type=int, default=2,
+                        help="evaluate with 1 and 2 workers alternately this many times")
     parser.add_argument("--short", action="store_true", help="evaluate a 0.15 s tightening")
     args = parser.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "0")
@@ -108,7 +115,7 @@ def main() -> None:
         if not args.skip_evaluate:
             print(f"jointsim evaluate, {MATRIX_RUNS}-run matrix ({' '.join(MATRIX)}"
                   f"{', short tightening' if args.short else ''}):")
-            evaluate(work, args.short)
+            evaluate(work, args.short, args.rounds)
 
 
 if __name__ == "__main__":
