@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -76,6 +77,12 @@ def run_process(work: Path, repeat: int) -> None:
               f"{process_s - loop_s:.2f} s")
 
 
+def _children_cpu_s() -> float:
+    """CPU time (s) of every finished child process and its descendants (the workers)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def evaluate(work: Path, short: bool, rounds: int) -> None:
     """1 and 2 workers alternately, `rounds` times each; the best rate of each counts (the
     machine may be shared: alternating exposes both to the same load)."""
@@ -84,14 +91,17 @@ def evaluate(work: Path, short: bool, rounds: int) -> None:
     for n in range(rounds):
         for workers in (1, 2):
             out = work / f"evaluate-{workers}-{n}"
+            cpu_before = _children_cpu_s()
             seconds = wall(JOINTSIM + ["evaluate", *MATRIX, *extra, "--workers", str(workers),
                                        "--out", str(out)], work)
+            cores = (_children_cpu_s() - cpu_before) / seconds
             rows = (out / "rows.jsonl").read_text().count("\n")
             assert rows == MATRIX_RUNS, rows
             rates[workers].append(60.0 * rows / seconds)
             print(f"  {workers} worker{'s' if workers > 1 else ' '}: {rows} runs in "
                   f"{seconds:6.1f} s = {rates[workers][-1]:6.1f} runs/min (whole command, "
-                  f"start-up included)", flush=True)
+                  f"start-up included); it obtained {cores:.2f} processors on average "
+                  f"(CPU time / wall time; {os.getloadavg()[0]:.1f} load average)", flush=True)
     one, two = max(rates[1]), max(rates[2])
     print(f"  best: 1 worker {one:.1f} runs/min, 2 workers {two:.1f} runs/min: 2 workers / 1 "
           f"worker = {two / one:.2f} x (target >= 1.8; {os.cpu_count()} processors here)")
