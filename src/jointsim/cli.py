@@ -81,7 +81,10 @@ def _add_set(parser: argparse.ArgumentParser, what: str = "scenario") -> None:
 def _add_run(commands: argparse._SubParsersAction) -> None:
     run = _subparser(commands, "run", "simulate one tightening and write its results",
                      "Simulate one tightening: print a summary and write metrics.json, "
-                     "trace.csv, scenario.toml and run.rrd into the run folder.")
+                     "trace.csv, scenario.toml and run.rrd into the run folder. Requirements: "
+                     "R1, after snug while the tool turns |T_m - T_ideal| <= 1 % of T_final; "
+                     "R2, at standstill the motor within 2 deg of where the stopped screw "
+                     "holds it.")
     run.add_argument("scenario", nargs="?", default=None,
                      help="scenario TOML or drivetrain MJCF (default: "
                           "models/scenarios/two_stage_hard.toml)")
