@@ -65,7 +65,7 @@ def _augmented(bench: AffineBench) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Discretised:
-    """The exactly discretised bench over n_steps physics steps of `timestep_s`.
+    """The exactly discretised bench over n_steps physics steps.
 
     x[k+1] = phi @ x[k] + gamma * v[k] + forcing[k]; x = [bench qpos, bench qvel, current];
     tool_angle_rad / tool_speed_rad_s: the profile at every step start k h (n_steps + 1)."""
@@ -76,7 +76,6 @@ class Discretised:
     tool_angle_rad: np.ndarray
     tool_speed_rad_s: np.ndarray
     bench_dofs: np.ndarray
-    timestep_s: float
 
 
 TAYLOR_TERMS = 20
@@ -155,7 +154,7 @@ def discretise(bench: AffineBench, profile: SpeedProfile, timestep_s: float,
             piece[:, nx + 4]
     return Discretised(phi=step[:, :nx], gamma=step[:, nx + 3], forcing=forcing,
                       tool_angle_rad=angle, tool_speed_rad_s=speed,
-                      bench_dofs=bench.bench_dofs, timestep_s=h)
+                      bench_dofs=bench.bench_dofs)
 
 
 @jit(compiled.PLANT_STEP_SIGNATURE)

@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import mujoco
 import numpy as np
 
@@ -38,6 +38,9 @@ from .drivetrain import (
 )
 from .drivetrain import tendon_coefficients as _coefficients
 from .errors import ModelError
+
+if TYPE_CHECKING:
+    import control
 
 OUTPUTS = ("current_A", "motor_angle_rad", "motor_speed_rad_s", "spring_torque_Nm",
            "tool_torque_Nm")
@@ -186,6 +189,8 @@ def held_tool_system(train: Drivetrain, tool_torque_Nm: float = 0.0) -> control.
     with _circuit_installed(train, plant):
         A, B, _ = _jacobians(_BenchDynamics(train, point), _scales(train, plant))
     states = [f"q_{j}_rad" for j in names] + [f"w_{j}_rad_s" for j in names] + ["i_A"]
+    import control  # only for the linear model: importing python-control costs about 1 s
+
     return control.ss(A, B.reshape(-1, 1), _outputs(train, n_states), np.zeros((len(OUTPUTS), 1)),
                       states=states, inputs=["voltage_V"], outputs=list(OUTPUTS),
                       name=train.model.names.split(b"\0", 1)[0].decode() or "bench")

@@ -16,12 +16,14 @@ Two ways to write one:
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..compiled import python_of
 from ..drivetrain import DrivetrainParameters
 from ..screw import JointLaw
 from ..sensors import Measurement
@@ -95,6 +97,18 @@ class ControllerKernel:
     update: Callable
     params: np.ndarray
     initial_state: np.ndarray = field(repr=False)
+
+    def __reduce__(self):
+        # Pickled by the update function's module and name: unpickling a numba dispatcher
+        # itself recompiles it from scratch (tens of seconds), the module's one is cached.
+        function = python_of(self.update)
+        return (_kernel_from_name, (function.__module__, function.__qualname__, self.params,
+                                    self.initial_state))
+
+
+def _kernel_from_name(module: str, name: str, params: np.ndarray,
+                      initial_state: np.ndarray) -> ControllerKernel:
+    return ControllerKernel(getattr(importlib.import_module(module), name), params, initial_state)
 
 
 class KernelController(Controller):
