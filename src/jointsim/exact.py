@@ -207,7 +207,7 @@ def exact_plant(bench: Bench) -> Plant:
     table = np.column_stack([exact.forcing, exact.tool_angle_rad[1:], exact.tool_speed_rad_s[1:]])
     return Plant(step=exact_step, ints=ints, reals=reals, table=np.ascontiguousarray(table),
                  qpos=d.qpos.copy(), qvel=d.qvel.copy(), act=d.act.copy(),
-                 clock=np.zeros(1), bad_accel=np.zeros(1, dtype=np.int32), held_V=held,
+                 clock=np.zeros(1), failed=np.zeros(1, dtype=np.int32), held_V=held,
                  running=lambda: contextlib.nullcontext(callbacks.WarningLog()))
 
 

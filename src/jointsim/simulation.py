@@ -356,10 +356,10 @@ def _engine(controller: Controller) -> tuple[Callable, ControllerKernel]:
 @dataclass
 class Plant:
     """A plant for the loop (module docstring): its step function and constants, its state
-    arrays in MuJoCo's coordinates, `bad_accel` (int32, one element: > 0 stops the run as
-    unstable), the voltage the drive holds at t = 0, and `running()`, a context manager around
-    the run that yields its callbacks.WarningLog. `owners` keeps alive what the raw addresses in
-    `ints` point into."""
+    arrays in MuJoCo's coordinates, `failed` (int32[1], > 0 once its numerics failed: the run
+    stops as unstable), the voltage the drive holds at t = 0, and `running()`, a context
+    manager around the run that yields its callbacks.WarningLog. `owners` keeps alive what the
+    raw addresses in `ints` point into."""
 
     step: Callable
     ints: np.ndarray
@@ -369,7 +369,7 @@ class Plant:
     qvel: np.ndarray
     act: np.ndarray
     clock: np.ndarray
-    bad_accel: np.ndarray
+    failed: np.ndarray
     held_V: float
     running: Callable[[], contextlib.AbstractContextManager[callbacks.WarningLog]]
     owners: tuple = ()
@@ -404,12 +404,12 @@ def mujoco_plant(bench: Bench) -> Plant:
                      d.ctrl[motor:].ctypes.data, d.qfrc_applied[drive.dof:].ctypes.data,
                      drive.qpos, drive.dof], dtype=np.int64)
     clock = mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double)
-    bad_accel = mjlayout.scalar_view(
+    failed = mjlayout.scalar_view(
         d._address + layout.warning_number
         + layout.warning_stride * int(mujoco.mjtWarning.mjWARN_BADQACC), ctypes.c_int32)
     return Plant(step=mujoco_step, ints=ints, reals=np.array([drive.inertia_kgm2, drive.wn]),
                  table=drive.table, qpos=d.qpos, qvel=d.qvel, act=d.act, clock=clock,
-                 bad_accel=bad_accel, held_V=held,
+                 failed=failed, held_V=held,
                  running=lambda: callbacks.installed(
                      act_dyn=_circuit_callback(motor, circuit, layout)),
                  owners=(model, d))
@@ -464,7 +464,7 @@ def run_plant(bench: Bench, plant: Plant, listener: Listener | None = None,
                              ideal_at_samples, spring_coef, sensors["transducer_qpos"],
                              sensors["transducer_coef"], rec.fine, rec.control, telemetry,
                              rec.counters, rec.held, rec.saturated, warnings.raised,
-                             plant.bad_accel, rec.info, min(n_samples, rec.counters[0] + chunk))
+                             plant.failed, rec.info, min(n_samples, rec.counters[0] + chunk))
                 if ended == RUNNING and listener is not None:
                     sent = _send_chunk(listener, bench, rec, spring_coef, k_s, sent)
             status, message = _ending(ended, rec.info, warnings, run,
