@@ -41,11 +41,6 @@ def jit(signature=None) -> Callable:
     return decorate
 
 
-def python_of(fn: Callable) -> Callable:
-    """The plain-Python function behind a `jit` function (itself when not compiled)."""
-    return getattr(fn, "py_func", fn)
-
-
 if numba is not None:
     ARRAY = types.float64[::1]
     INT_ARRAY = types.int64[::1]
@@ -68,27 +63,27 @@ def call_c(function_address: int, first_address: int, second_address: int) -> No
     """Call the C function `void f(void*, void*)` at `function_address` (e.g. MuJoCo's
     `mj_step(const mjModel*, mjData*)`) with two addresses. Through ctypes in Python; as a
     direct call in compiled code."""
-    _VOID2(function_address)(first_address, second_address)
+    _VOID2(int(function_address))(int(first_address), int(second_address))
 
 
 def double_at(address: int) -> float:
     """The C double stored at `address` (read through ctypes in Python, a load when compiled)."""
-    return ctypes.c_double.from_address(address).value
+    return ctypes.c_double.from_address(int(address)).value
 
 
 def pointer_at(address: int) -> int:
     """The pointer (as an integer) stored at `address`."""
-    return ctypes.c_int64.from_address(address).value
+    return ctypes.c_int64.from_address(int(address)).value
 
 
 def int_at(address: int) -> int:
     """The C int (32 bits) stored at `address`."""
-    return ctypes.c_int32.from_address(address).value
+    return ctypes.c_int32.from_address(int(address)).value
 
 
 def store_double(address: int, value: float) -> None:
     """Store a C double at `address`."""
-    ctypes.c_double.from_address(address).value = value
+    ctypes.c_double.from_address(int(address)).value = float(value)
 
 
 if numba is not None:

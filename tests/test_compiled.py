@@ -1,0 +1,219 @@
+"""The compiled engine against its plain-Python execution and against MuJoCo itself.
+
+The reference runs are the same loop, controllers and callbacks executed as plain Python in a
+separate process (NUMBA_DISABLE_JIT=1): every sample must agree bit for bit. The sensors read
+from the state are checked against MuJoCo's own sensors, the compiled circuit callback against
+the Python one, the layout offsets against the bindings' fields."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from jointsim import callbacks, compiled, mjlayout
+from jointsim.circuit import ArmatureCircuit
+from jointsim.controllers.base import Controller
+from jointsim.drivetrain import load_drivetrain
+from jointsim.runs import run_scenario
+from jointsim.scenario import build_bench, load_scenario
+from jointsim.sensors import SensorModel, SensorSettings
+from jointsim.simulation import _sensor_sources, simulate
+
+REPO = Path(__file__).resolve().parents[1]
+SHORT = ["joint.rundown_turns=0.5", "tool.ramp_up_s=0.02", "tool.pause_s=0.01",
+         "tool.second_ramp_s=0.02", "tool.final_hold_s=0.01"]
+CONTROLLER_CASES = {
+    f"{name}-delay{delay}": [f'controller.name="{name}"', f"run.delay_samples={delay}", *SHORT]
+    for name in ("pid", "ff", "ff_current", "lqg") for delay in (0, 1)}
+CONTROLLER_CASES["constant"] = ['controller.name="constant"', "controller.constant.voltage_V=3",
+                                "controller.constant.step_time_s=0.01",
+                                "controller.constant.step_voltage_V=-2",
+                                "run.divergence_error_Nm=1e9", *SHORT]
+CONTROLLER_CASES["pid-diverging"] = ['controller.name="pid"', "controller.pid.kp_V_per_rad=1e5",
+                                     *SHORT]
+
+_PLAIN_PYTHON_RUNS = """
+import json, sys
+import numpy as np
+from jointsim import compiled
+from jointsim.runs import run_scenario, write_run
+from jointsim.scenario import load_scenario
+assert not compiled.ENABLED
+out, cases = sys.argv[1], json.loads(sys.argv[2])
+tables = {}
+for case, overrides in cases.items():
+    trace = run_scenario(load_scenario(overrides=overrides)).trace
+    for key, values in {**trace.fine, **trace.control}.items():
+        tables[f"{case}/{key}"] = values
+    tables[f"{case}/status"] = np.array([trace.status, trace.message])
+np.savez(out + "/cases.npz", **tables)
+write_run(run_scenario(load_scenario()), __import__("pathlib").Path(out) / "default", rrd=False)
+"""
+
+needs_numba = pytest.mark.skipif(not compiled.ENABLED, reason="numba disabled: nothing compiled")
+
+
+@pytest.fixture(scope="module")
+def plain_python(tmp_path_factory):
+    """The controller cases and the default run, executed without JIT in another process."""
+    out = tmp_path_factory.mktemp("plain_python")
+    env = dict(os.environ, NUMBA_DISABLE_JIT="1")
+    subprocess.run([sys.executable, "-c", _PLAIN_PYTHON_RUNS, str(out),
+                    json.dumps(CONTROLLER_CASES)], env=env, check=True, cwd=out)
+    return out
+
+
+@needs_numba
+def test_default_trace_csv_is_identical_to_the_plain_python_run(plain_python, tmp_path):
+    result = run_scenario(load_scenario())
+    assert result.trace.extra["wall_time_s"] < 60.0  # a generous ceiling only
+    result.trace.write_csv(tmp_path / "trace.csv")
+    assert (tmp_path / "trace.csv").read_bytes() == \
+        (plain_python / "default" / "trace.csv").read_bytes()
+
+
+@needs_numba
+@pytest.mark.parametrize("case", sorted(CONTROLLER_CASES))
+def test_compiled_controller_and_loop_match_plain_python_per_sample(plain_python, case):
+    reference = np.load(plain_python / "cases.npz")
+    trace = run_scenario(load_scenario(overrides=CONTROLLER_CASES[case])).trace
+    assert trace.status == ("diverged" if "diverging" in case else "completed")
+    signals = {**trace.fine, **trace.control, "status": np.array([trace.status, trace.message])}
+    keys = [k[len(case) + 1:] for k in reference.files if k.startswith(case + "/")]
+    assert set(keys) == set(signals)
+    for key in keys:
+        np.testing.assert_array_equal(signals[key], reference[f"{case}/{key}"], err_msg=key)
+
+
+class PythonConstant(Controller):
+    """A user's controller in plain Python: 40 V, then -25 V from 0.05 s."""
+
+    def reset(self) -> None:
+        pass
+
+    def update(self, measurement) -> float:
+        self.telemetry["reference_motor_angle_rad"] = 0.0
+        return -25.0 if measurement.time_s >= 0.05 else 40.0
+
+
+def test_a_plain_python_controller_runs_the_same_loop_as_the_compiled_one():
+    sets = ['controller.name="constant"', "controller.constant.voltage_V=40",
+            "controller.constant.step_time_s=0.05", "controller.constant.step_voltage_V=-25",
+            "sensors.noise=false", "run.divergence_error_Nm=1e9", *SHORT]
+    compiled_run = simulate(build_bench(load_scenario(overrides=sets)))
+    bench = build_bench(load_scenario(overrides=sets))
+    bench.controller = PythonConstant(bench.controller.context)
+    assert bench.controller.kernel() is None
+    python_run = simulate(bench)
+    assert python_run.status == compiled_run.status == "completed"
+    for key, values in compiled_run.fine.items():
+        np.testing.assert_array_equal(python_run.fine[key], values, err_msg=key)
+
+
+def test_a_subclass_replacing_update_runs_its_own_update():
+    bench = build_bench(load_scenario(overrides=['controller.name="pid"', *SHORT]))
+    cls = type(bench.controller)
+    calls = []
+
+    def counted(self, measurement):
+        calls.append(measurement.time_s)
+        return cls.update(self, measurement)
+
+    bench.controller.__class__ = type("CountedPID", (cls,), {"update": counted})
+    trace = simulate(bench)
+    assert trace.status == "completed"
+    assert calls == list(trace.control["time_s"])
+
+
+@pytest.mark.parametrize("path", [REPO / "models/test_joint.xml",
+                                  *sorted((REPO / "models/drivetrains").glob("*/*.xml"))],
+                         ids=lambda p: p.stem)
+def test_sensors_read_from_the_state_equal_mujoco_sensors(path):
+    train = load_drivetrain(path)
+    model = train.model
+    sources = _sensor_sources(train, model)
+    d = mujoco.MjData(model)
+    rng = np.random.default_rng(1)
+    adr = train.sensor_adr
+    for _ in range(20):
+        d.qpos[:] = rng.normal(0.0, 3.0, model.nq)
+        d.qvel[:] = rng.normal(0.0, 50.0, model.nv)
+        mujoco.mj_forward(model, d)
+        assert d.sensordata[adr["motor_angle"]] == d.qpos[sources["rotor_qpos"]]
+        assert d.sensordata[adr["motor_speed"]] == d.qvel[sources["rotor_dof"]]
+        twist = 0.0
+        for q, c in zip(sources["transducer_qpos"], sources["transducer_coef"], strict=True):
+            twist += c * d.qpos[q]
+        assert twist == d.ten_length[train.transducer_tendon]
+
+
+def test_compiled_circuit_callback_equals_the_python_callback():
+    train = load_drivetrain(REPO / "models/test_joint.xml")
+    model, motor = train.model, train.motor_actuator
+    p = train.parameters()
+    circuit = ArmatureCircuit(p.resistance_ohm, p.inductance_H, p.torque_constant_Nm_per_A,
+                              p.voltage_limit_V)
+    runs = []
+    for act_dyn in (callbacks.circuit_dynamics(motor, circuit),
+                    callbacks.compiled_circuit_dynamics(motor, mjlayout.derive(model))):
+        d = mujoco.MjData(model)
+        states = []
+        with callbacks.installed(act_dyn=act_dyn):
+            for step in range(2000):
+                d.ctrl[motor] = 450.0 * np.sin(step * 0.01)  # beyond v_max at times: clamped
+                mujoco.mj_step(model, d)
+                states.append(np.concatenate([d.qpos, d.qvel, d.act]))
+        runs.append(np.array(states))
+    assert np.abs(runs[0][:, -1]).max() > 10.0  # the current did move
+    np.testing.assert_array_equal(runs[1], runs[0])
+
+
+def test_layout_offsets_read_the_bindings_fields():
+    model = load_drivetrain(REPO / "models/test_joint.xml").model
+    layout = mjlayout.derive(model)
+    d = mujoco.MjData(model)
+    mujoco.mj_step(model, d)
+    base = d._address
+    assert compiled.pointer_at(base + layout.data_ctrl) == d.ctrl.ctypes.data
+    assert compiled.pointer_at(base + layout.data_act) == d.act.ctypes.data
+    assert compiled.pointer_at(base + layout.data_actuator_velocity) == \
+        d.actuator_velocity.ctypes.data
+    assert compiled.double_at(base + layout.data_time) == d.time == model.opt.timestep
+    d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number = 3
+    assert compiled.int_at(base + layout.warning_number + layout.warning_stride
+                           * int(mujoco.mjtWarning.mjWARN_BADQACC)) == 3
+    m = model._address
+    assert compiled.pointer_at(m + layout.model_actuator_dynprm) == \
+        model.actuator_dynprm.ctypes.data
+
+
+def test_block_of_noise_draws_equals_one_draw_per_sample():
+    settings = SensorSettings(speed_noise_rad_s=0.1)
+    one_by_one = SensorModel(settings, np.random.default_rng(7))
+    block = SensorModel(settings, np.random.default_rng(7)).draws(50)
+    for row in block:
+        m = one_by_one.measure(0.0, 1.0, 2.0, 3.0, 4.0)
+        noisy = np.array([1.0, 2.0, 3.0, 4.0]) + np.array([0.05, 1e-5, 0.1, 0.05]) * row
+        assert (m.current_A, m.motor_angle_rad, m.motor_speed_rad_s, m.spring_torque_Nm) == \
+            tuple(noisy)
+
+
+def test_interrupting_a_run_keeps_the_partial_trace():
+    bench = build_bench(load_scenario(overrides=SHORT))
+    chunks = []
+
+    def listener(chunk):
+        chunks.append(chunk)
+        if len(chunks) == 3:
+            raise KeyboardInterrupt
+
+    trace = simulate(bench, listener=listener, chunk_samples=100)
+    assert trace.status == "interrupted"
+    assert len(trace.control["time_s"]) == 300
+    streamed = np.concatenate([c.fine["time_s"] for c in chunks[:3]])
+    np.testing.assert_array_equal(streamed, trace.fine["time_s"][:len(streamed)])
