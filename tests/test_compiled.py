@@ -217,3 +217,38 @@ def test_interrupting_a_run_keeps_the_partial_trace():
     assert len(trace.control["time_s"]) == 300
     streamed = np.concatenate([c.fine["time_s"] for c in chunks[:3]])
     np.testing.assert_array_equal(streamed, trace.fine["time_s"][:len(streamed)])
+
+
+class PythonLaw:
+    """A user's joint law with no compiled form (here the two-zone law, delegated)."""
+
+    def __init__(self, law):
+        self.law, self.snug_angle_rad = law, law.snug_angle_rad
+
+    def torque(self, theta_rad):
+        return self.law.torque(theta_rad)
+
+    def slope(self, theta_rad):
+        return self.law.slope(theta_rad)
+
+    def angle_at_torque(self, torque_Nm):
+        return self.law.angle_at_torque(torque_Nm)
+
+
+@pytest.mark.parametrize("name", ["pid", "lqg"])
+def test_a_law_without_compiled_form_runs_the_controller_in_python(name):
+    from dataclasses import replace
+
+    from jointsim.controllers import build_controller
+
+    scenario = load_scenario(overrides=[f'controller.name="{name}"', *SHORT])
+    compiled_run = simulate(build_bench(scenario))
+    bench = build_bench(scenario)
+    context = replace(bench.controller.context, law=PythonLaw(bench.controller.context.law))
+    bench.controller = build_controller(name, scenario.controller_params, context)
+    assert bench.controller.kernel() is None
+    python_run = simulate(bench)
+    assert python_run.status == compiled_run.status == "completed"
+    for key, values in {**compiled_run.fine, **compiled_run.control}.items():
+        np.testing.assert_array_equal({**python_run.fine, **python_run.control}[key], values,
+                                      err_msg=key)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import types as pytypes
 from collections.abc import Callable
 
 try:
@@ -28,10 +29,15 @@ ENABLED = numba is not None and os.environ.get("NUMBA_DISABLE_JIT", "0") in ("",
 """True when functions decorated with `jit` are compiled."""
 
 
+_PYTHON_SOURCES: set[Callable] = set()
+"""The Python functions behind every `jit` function (for `python_twin`)."""
+
+
 def jit(signature=None) -> Callable:
     """Decorator: numba `njit(signature, cache=True)` if compiling, else the function itself."""
 
     def decorate(fn: Callable) -> Callable:
+        _PYTHON_SOURCES.add(fn)
         if numba is None:
             return fn
         if signature is None:
@@ -39,6 +45,32 @@ def jit(signature=None) -> Callable:
         return numba.njit(signature, cache=True)(fn)
 
     return decorate
+
+
+def python_twin(fn: Callable, replacements: dict[str, Callable]) -> Callable:
+    """`fn` (a `jit` function) executed as plain Python, with every `jit` function it calls,
+    directly or through others, also as Python, and the global names in `replacements` bound
+    to the given Python callables instead. This is how compiled code runs on a Python object
+    it cannot compile (e.g. a user's joint law replacing `law_torque`): the same source, not a
+    second copy."""
+    twins: dict[Callable, Callable] = {}
+
+    def twin(source: Callable) -> Callable:
+        if source in twins:
+            return twins[source]
+        namespace = dict(source.__globals__)
+        made = pytypes.FunctionType(source.__code__, namespace, source.__name__,
+                                    source.__defaults__, source.__closure__)
+        twins[source] = made
+        for name in source.__code__.co_names:
+            value = getattr(namespace.get(name), "py_func", namespace.get(name))
+            if name in replacements:
+                namespace[name] = replacements[name]
+            elif isinstance(value, pytypes.FunctionType) and value in _PYTHON_SOURCES:
+                namespace[name] = twin(value)
+        return made
+
+    return twin(getattr(fn, "py_func", fn))
 
 
 if numba is not None:

@@ -6,8 +6,9 @@ simulation loop. The two-zone law of the design study is `TwoZoneJoint`.
 
 Compiled controllers evaluate the law inside numba code: a law that has a compiled form gives
 `compiled_form()`, a float array [kind, p1, p2, p3] that `law_torque` and `law_slope` evaluate
-(kind TWO_ZONE: c, k, theta_snug; kind CONSTANT: c). A law without one still works everywhere;
-the controllers then run their update in plain Python (`controllers.base`).
+(kind TWO_ZONE: c, k, theta_snug; kind CONSTANT: c). A law without one still works everywhere:
+the controllers then run the same update code as plain Python with the law's own methods
+(`python_law`, `compiled.python_twin`).
 """
 
 from __future__ import annotations
@@ -104,6 +105,15 @@ def law_form(law: JointLaw) -> np.ndarray | None:
     """The law's compiled form, or None if it has none."""
     form = getattr(law, "compiled_form", None)
     return None if form is None else np.asarray(form(), dtype=float)
+
+
+def python_law(law: JointLaw) -> dict:
+    """For a law without a compiled form: Python stand-ins for `law_torque` and `law_slope`
+    (see `compiled.python_twin`), which ignore the form and call the law; {} otherwise."""
+    if law_form(law) is not None:
+        return {}
+    return {"law_torque": lambda form, theta_rad: float(law.torque(theta_rad)),
+            "law_slope": lambda form, theta_rad: float(law.slope(theta_rad))}
 
 
 @jit()

@@ -22,8 +22,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..compiled import jit, python_twin
 from ..drivetrain import DrivetrainParameters
-from ..screw import JointLaw
+from ..screw import LAW_FORM_SIZE, JointLaw, law_form, python_law
 from ..sensors import Measurement
 
 
@@ -47,6 +48,39 @@ class DesignContext:
     def scheduled_torque_Nm(self, time_s: float) -> float:
         """The extra reference torque at `time_s` (0 without a schedule)."""
         return 0.0 if self.torque_schedule is None else float(self.torque_schedule(time_s))
+
+    def compiled_forms(self) -> tuple[np.ndarray, np.ndarray]:
+        """The forms compiled code reads: the law's (`screw.law_torque`) and the schedule's
+        (`scheduled_torque`: zeros = none); zeros where one has none (see
+        `python_replacements`)."""
+        law = law_form(self.law)
+        schedule = self.torque_schedule
+        form = getattr(schedule, "compiled_form", None)
+        return (np.zeros(LAW_FORM_SIZE) if law is None else law,
+                np.asarray(form(), dtype=float) if form is not None
+                else np.zeros(SCHEDULE_SIZE))
+
+    def python_replacements(self) -> dict[str, Callable]:
+        """Python stand-ins (for `compiled.python_twin`) of the law and schedule functions
+        where the law or the schedule has no compiled form; {} if both have one."""
+        replacements = python_law(self.law)
+        if self.torque_schedule is not None and \
+                getattr(self.torque_schedule, "compiled_form", None) is None:
+            replacements["scheduled_torque"] = lambda form, time_s: self.scheduled_torque_Nm(
+                time_s)
+        return replacements
+
+
+SCHEDULE_SIZE = 3
+"""A torque schedule's compiled form: [kind (0 none, 1 a step), step time s, step size Nm]."""
+
+
+@jit()
+def scheduled_torque(schedule: np.ndarray, time_s: float) -> float:
+    """The extra reference torque (Nm) of a schedule form at `time_s`."""
+    if schedule[0] == 1.0 and time_s >= schedule[1]:
+        return schedule[2]
+    return 0.0
 
 
 class Controller(ABC):
@@ -98,17 +132,30 @@ class ControllerKernel:
 
 
 class KernelController(Controller):
-    """A controller whose update is a `ControllerKernel`; subclasses set `self._kernel` in their
-    constructor (`design.compiled_law_and_schedule` gives the law and schedule forms it reads)."""
+    """A controller whose update is a `ControllerKernel`, set by the subclass's constructor
+    with `set_kernel` (`DesignContext.compiled_forms` gives the law and schedule forms it reads).
+
+    A law or schedule without a compiled form makes the controller run the same kernel as
+    plain Python on the Python law (`kernel()` is then None)."""
 
     def __init__(self, context: DesignContext):
         super().__init__(context)
         self._kernel: ControllerKernel | None = None
+        self._update: Callable | None = None
         self.state = np.zeros(0)
 
+    def set_kernel(self, kernel: ControllerKernel) -> None:
+        replacements = self.context.python_replacements()
+        self._kernel = kernel
+        self._update = python_twin(kernel.update, replacements) if replacements else kernel.update
+        self.reset()
+
     def kernel(self) -> ControllerKernel | None:
-        """The kernel, unless a subclass replaced `update` in Python: then that update runs."""
-        return self._kernel if type(self).update is KernelController.update else None
+        """The kernel, unless it runs in Python: on a Python law or schedule, or where a
+        subclass replaced `update` in Python (then that update runs)."""
+        if self.context.python_replacements() or type(self).update is not KernelController.update:
+            return None
+        return self._kernel
 
     def reset(self) -> None:
         self.state = self._kernel.initial_state.copy()
@@ -118,7 +165,7 @@ class KernelController(Controller):
         values = np.array([m.time_s, m.current_A, m.motor_angle_rad, m.motor_speed_rad_s,
                            m.spring_torque_Nm], dtype=float)
         telemetry = np.zeros(len(self.telemetry_keys))
-        command = self._kernel.update(self._kernel.params, self.state, values, telemetry)
+        command = self._update(self._kernel.params, self.state, values, telemetry)
         self.telemetry.update(zip(self.telemetry_keys, telemetry.tolist(), strict=True))
         return float(command)
 

@@ -33,7 +33,6 @@ class ConstantController(KernelController):
         super().__init__(context)
         self.params = params
         step = math.inf if params.step_time_s is None else params.step_time_s
-        self._kernel = ControllerKernel(
+        self.set_kernel(ControllerKernel(
             constant_update, np.array([params.voltage_V, step, params.step_voltage_V]),
-            np.zeros(0))
-        self.reset()
+            np.zeros(0)))

@@ -21,11 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..compiled import jit
+from ..compiled import jit, python_twin
 from ..drivetrain import DrivetrainParameters
 from ..errors import DesignError
-from ..screw import LAW_FORM_SIZE, JointLaw, law_form, law_slope, law_torque
-from .base import DesignContext
+from ..screw import LAW_FORM_SIZE, JointLaw, law_form, law_slope, law_torque, python_law
 
 
 @dataclass(frozen=True)
@@ -106,19 +105,21 @@ class SmoothedLaw:
 
     def __init__(self, law: JointLaw, width_rad: float):
         form = law_form(law)
-        if form is None:
-            raise DesignError(f"the joint law {type(law).__name__} has no compiled form "
-                              "(compiled_form()), which the built-in controllers evaluate")
         self.law = law
         self.snug = float(law.snug_angle_rad)
         self.width = float(width_rad)
         probe = max(self.width, 1e-6)
         self.slope_jump = float(law.slope(self.snug + probe) - law.slope(self.snug - probe))
-        self.form = np.concatenate([[self.snug, self.width, self.slope_jump], form])
+        # A law without a compiled form leaves its slots unused (`python_law`).
+        self.form = np.concatenate([[self.snug, self.width, self.slope_jump],
+                                    np.zeros(LAW_FORM_SIZE) if form is None else form])
+        replacements = python_law(law)
+        self._derivatives = (python_twin(smoothed_derivatives, replacements) if replacements
+                             else smoothed_derivatives)
 
     def derivatives(self, theta_rad: float) -> tuple[float, float, float, float]:
         """(T Nm, dT/dtheta, d2T/dtheta2, d3T/dtheta3) of the smoothed copy at theta."""
-        return smoothed_derivatives(self.form, float(theta_rad))
+        return self._derivatives(self.form, float(theta_rad))
 
 
 @jit()
@@ -162,7 +163,10 @@ def reference(law: SmoothedLaw, spring_Nm_per_rad: float, screw_inertia_kgm2: fl
     T_ref = T(theta_t) + J_s a_t; the motor follows theta_r = theta_t + T_ref / k_s, hence
     w_r = w_t (1 + T'/k_s), a_r = a_t (1 + T'/k_s) + T'' w_t^2 / k_s and
     j_r = (3 T'' w_t a_t + T''' w_t^3) / k_s."""
-    return ReferenceState(*reference_values(
+    values = reference_values
+    if python_law(law.law):
+        values = python_twin(reference_values, python_law(law.law))
+    return ReferenceState(*values(
         law.form, spring_Nm_per_rad, screw_inertia_kgm2, float(tool_angle_rad),
         float(tool_speed_rad_s), float(tool_accel_rad_s2), float(extra_torque_Nm)))
 
@@ -183,39 +187,6 @@ def feedforward_current(inertia_kgm2: float, damping_Nms_per_rad: float,
 @jit()
 def clamp(value: float, limit: float) -> float:
     return min(max(value, -limit), limit)
-
-
-SCHEDULE_SIZE = 3
-"""A torque schedule's form: [kind (0 none, 1 step), step time s, step size Nm]."""
-
-
-def schedule_form(context: DesignContext) -> np.ndarray | None:
-    """The compiled form of the context's torque schedule (zeros: none); None if it has none."""
-    schedule = context.torque_schedule
-    if schedule is None:
-        return np.zeros(SCHEDULE_SIZE)
-    form = getattr(schedule, "compiled_form", None)
-    return None if form is None else np.asarray(form(), dtype=float)
-
-
-def compiled_law_and_schedule(context: DesignContext) -> tuple[np.ndarray, np.ndarray]:
-    """The compiled forms of the context's joint law and torque schedule; a clear error if one
-    has none."""
-    law, schedule = law_form(context.law), schedule_form(context)
-    for form, what in ((law, f"joint law {type(context.law).__name__}"),
-                       (schedule, f"torque schedule {type(context.torque_schedule).__name__}")):
-        if form is None:
-            raise DesignError(f"the {what} has no compiled form (compiled_form()), which the "
-                              "built-in controllers evaluate")
-    return law, schedule
-
-
-@jit()
-def scheduled_torque(schedule: np.ndarray, time_s: float) -> float:
-    """The extra reference torque (Nm) of a schedule form at `time_s`."""
-    if schedule[0] == 1.0 and time_s >= schedule[1]:
-        return schedule[2]
-    return 0.0
 
 
 PID_GAINS_SIZE, PID_STATE_SIZE = 5, 4

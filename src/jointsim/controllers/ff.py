@@ -89,9 +89,8 @@ class FFController(KernelController):
                           params.derivative_filter_hz, context.period_s)
         kernel_params = np.concatenate([[c1, c2, c3, p.voltage_limit_V], gains,
                                         tool_reference_block(context, p, params)])
-        self._kernel = ControllerKernel(ff_update, kernel_params,
-                                        np.zeros(TOOL_STATE_SIZE + PID_STATE_SIZE))
-        self.reset()
+        self.set_kernel(ControllerKernel(ff_update, kernel_params,
+                                        np.zeros(TOOL_STATE_SIZE + PID_STATE_SIZE)))
 
     def state_vector(self) -> np.ndarray:
         return np.concatenate([self.state[:3], pid_state(self.state[TOOL_STATE_SIZE:])])

@@ -106,9 +106,8 @@ class FFCurrentController(KernelController):
             [p.inertia_kgm2, p.damping_Nms_per_rad, p.torque_constant_Nm_per_A,
              p.resistance_ohm, p.inductance_H, p.voltage_limit_V], outer, inner,
             tool_reference_block(context, p, params)])
-        self._kernel = ControllerKernel(ff_current_update, kernel_params,
-                                        np.zeros(TOOL_STATE_SIZE + 2 * PID_STATE_SIZE))
-        self.reset()
+        self.set_kernel(ControllerKernel(ff_current_update, kernel_params,
+                                        np.zeros(TOOL_STATE_SIZE + 2 * PID_STATE_SIZE)))
 
     def state_vector(self) -> np.ndarray:
         return np.concatenate([self.state[:3], pid_state(self.state[_OUTER_STATE:]),

@@ -29,17 +29,20 @@ import numpy as np
 
 from ..compiled import KERNEL_SIGNATURE, jit
 from ..params import param
-from .base import ControllerKernel, DesignContext, KernelController
-from .design import (
+from .base import (
     SCHEDULE_SIZE,
+    ControllerKernel,
+    DesignContext,
+    KernelController,
+    scheduled_torque,
+)
+from .design import (
     SMOOTH_SIZE,
     JointSidePlant,
     SmoothedLaw,
     clamp,
-    compiled_law_and_schedule,
     feedforward_current,
     reference_values,
-    scheduled_torque,
     smoothed_derivatives,
     zoh,
 )
@@ -202,7 +205,7 @@ class LQGController(KernelController):
         super().__init__(context)
         self.params = p = params
         self.plant = plant = JointSidePlant.from_parameters(context.plant)
-        _, schedule = compiled_law_and_schedule(context)
+        _, schedule = context.compiled_forms()
         law = SmoothedLaw(context.law, p.kink_smoothing_rad)
         model = bench_model(plant, p.tool_jerk_psd, p.disturbance_psd, p.voltage_psd,
                             p.current_noise_A**2, p.angle_noise_rad**2, p.torque_noise_Nm**2,
@@ -214,8 +217,7 @@ class LQGController(KernelController):
              plant.torque_constant_Nm_per_A, plant.resistance_ohm, plant.inductance_H,
              plant.voltage_limit_V, p.error_limit_Nm],
             lq_gain(plant, p, context.period_s), kalman_form(estimator), law.form, schedule])
-        self._kernel = ControllerKernel(lqg_update, kernel_params, np.zeros(11))
-        self.reset()
+        self.set_kernel(ControllerKernel(lqg_update, kernel_params, np.zeros(11)))
 
     def state_vector(self) -> np.ndarray:
         # The command in the drive is state only with a computation delay.

@@ -31,15 +31,12 @@ import scipy.linalg
 
 from ..compiled import jit
 from ..params import param
-from .base import DesignContext
+from .base import SCHEDULE_SIZE, DesignContext, scheduled_torque
 from .design import (
-    SCHEDULE_SIZE,
     SMOOTH_SIZE,
     JointSidePlant,
     SmoothedLaw,
-    compiled_law_and_schedule,
     reference_values,
-    scheduled_torque,
     smoothed_derivatives,
     zoh,
 )
@@ -208,7 +205,7 @@ def tool_reference_block(context: DesignContext, plant: JointSidePlant,
     k_s = plant.spring_Nm_per_rad
     variance = params.angle_noise_rad**2 + (params.torque_noise_Nm / k_s)**2
     design = design_estimator(tool_model(params.tool_jerk_psd, variance), context.period_s)
-    _, schedule = compiled_law_and_schedule(context)
+    _, schedule = context.compiled_forms()
     law = SmoothedLaw(context.law, params.kink_smoothing_rad)
     return np.concatenate([[k_s, context.screw_inertia_kgm2, context.period_s,
                             context.delay_samples], kalman_form(design), law.form, schedule])

@@ -20,18 +20,21 @@ import numpy as np
 from ..compiled import KERNEL_SIGNATURE, jit
 from ..params import param
 from ..screw import LAW_FORM_SIZE, law_torque
-from .base import ControllerKernel, DesignContext, KernelController
+from .base import (
+    SCHEDULE_SIZE,
+    ControllerKernel,
+    DesignContext,
+    KernelController,
+    scheduled_torque,
+)
 from .design import (
     PID_GAINS_SIZE,
     PID_STATE_SIZE,
-    SCHEDULE_SIZE,
     clamp,
-    compiled_law_and_schedule,
     pid_gains,
     pid_integrate_unless_winding,
     pid_output,
     pid_state,
-    scheduled_torque,
     set_pid_state,
 )
 
@@ -74,14 +77,13 @@ class PIDController(KernelController):
     def __init__(self, context: DesignContext, params: PIDParams):
         super().__init__(context)
         self.params = params
-        law, schedule = compiled_law_and_schedule(context)
+        law, schedule = context.compiled_forms()
         plant = context.plant
         gains = pid_gains(params.kp_V_per_rad, params.ki_V_per_rad_s, params.kd_Vs_per_rad,
                           params.derivative_filter_hz, context.period_s)
         kernel_params = np.concatenate([[plant.spring_stiffness_Nm_per_rad,
                                          plant.voltage_limit_V], gains, law, schedule])
-        self._kernel = ControllerKernel(pid_update, kernel_params, np.zeros(PID_STATE_SIZE))
-        self.reset()
+        self.set_kernel(ControllerKernel(pid_update, kernel_params, np.zeros(PID_STATE_SIZE)))
 
     def state_vector(self) -> np.ndarray:
         return np.array(pid_state(self.state))
