@@ -53,6 +53,20 @@ for case, overrides in cases.items():
     tables[f"{case}/status"] = np.array([trace.status, trace.message])
 np.savez(out + "/cases.npz", **tables)
 write_run(run_scenario(load_scenario()), __import__("pathlib").Path(out) / "default", rrd=False)
+
+# A Python callback failing inside mj_step: the run fails, the process lives on.
+from jointsim import callbacks
+calls = []
+def failing_circuit(actuator, circuit):
+    def act_dyn(m, d, i):
+        calls.append(i)
+        if len(calls) > 400:
+            raise ValueError("circuit exploded")
+        return 0.0
+    return act_dyn
+callbacks.circuit_dynamics = failing_circuit
+trace = run_scenario(load_scenario(overrides=cases["constant"])).trace
+json.dump([trace.status, trace.message, trace.sim_time_s], open(out + "/failing.json", "w"))
 """
 
 needs_numba = pytest.mark.skipif(not compiled.ENABLED, reason="numba disabled: nothing compiled")
@@ -88,6 +102,13 @@ def test_compiled_controller_and_loop_match_plain_python_per_sample(plain_python
     assert set(keys) == set(signals)
     for key in keys:
         np.testing.assert_array_equal(signals[key], reference[f"{case}/{key}"], err_msg=key)
+
+
+def test_a_failing_python_callback_fails_the_plain_python_run_not_the_process(plain_python):
+    status, message, sim_time_s = json.loads((plain_python / "failing.json").read_text())
+    assert status == "failed" and "circuit exploded" in message
+    # 400 calls, 4 a step (RK4): the run stopped at step 100.
+    assert sim_time_s == pytest.approx(100 * 1e-5)
 
 
 class PythonConstant(Controller):

@@ -13,10 +13,11 @@ every controller rather than once per controller.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import types as pytypes
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 try:
     import numba
@@ -91,11 +92,33 @@ else:  # pragma: no cover
 _VOID2 = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
 
 
+_PYTHON_CALLS: dict[tuple[int, int, int], Callable[[], None]] = {}
+
+
 def call_c(function_address: int, first_address: int, second_address: int) -> None:
     """Call the C function `void f(void*, void*)` at `function_address` (e.g. MuJoCo's
-    `mj_step(const mjModel*, mjData*)`) with two addresses. Through ctypes in Python; as a
-    direct call in compiled code."""
-    _VOID2(int(function_address))(int(first_address), int(second_address))
+    `mj_step(const mjModel*, mjData*)`) with two addresses: a direct call in compiled code; in
+    Python the equivalent registered with `python_call`, else through ctypes."""
+    key = (int(function_address), int(first_address), int(second_address))
+    python = _PYTHON_CALLS.get(key)
+    if python is not None:
+        python()
+    else:
+        _VOID2(key[0])(key[1], key[2])
+
+
+@contextlib.contextmanager
+def python_call(function_address: int, first_address: int, second_address: int,
+                python: Callable[[], None]) -> Iterator[None]:
+    """Within the block, Python executions of `call_c` with these addresses call `python`
+    instead (e.g. the bindings' `mujoco.mj_step`, which turns a MuJoCo error or an exception in
+    a Python callback into a Python exception; through ctypes MuJoCo would end the process)."""
+    key = (int(function_address), int(first_address), int(second_address))
+    _PYTHON_CALLS[key] = python
+    try:
+        yield
+    finally:
+        del _PYTHON_CALLS[key]
 
 
 def double_at(address: int) -> float:

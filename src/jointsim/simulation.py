@@ -379,7 +379,8 @@ def simulate(bench: Bench, listener: Listener | None = None,
     status, message = "completed", ""
     chunk = chunk_samples if listener is not None else COMPILED_CHUNK_SAMPLES
     wall_start = time.perf_counter()
-    with callbacks.installed(act_dyn=_circuit_callback(motor, circuit, layout)) as warnings:
+    with callbacks.installed(act_dyn=_circuit_callback(motor, circuit, layout)) as warnings, \
+            compiled.python_call(*plant_ints[:3], lambda: mujoco.mj_step(model, d)):
         try:
             ended, sent = RUNNING, 0
             while ended == RUNNING:
