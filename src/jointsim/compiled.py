@@ -34,18 +34,34 @@ _PYTHON_SOURCES: set[Callable] = set()
 """The Python functions behind every `jit` function (for `python_twin`)."""
 
 
+_SIGNATURES: dict[Callable, object] = {}
+
+
 def jit(signature=None) -> Callable:
-    """Decorator: numba `njit(signature, cache=True)` if compiling, else the function itself."""
+    """Decorator: numba `njit(cache=True)` if compiling, else the function itself. A
+    `signature` is compiled on first need (`ready`), not at import."""
 
     def decorate(fn: Callable) -> Callable:
         _PYTHON_SOURCES.add(fn)
         if numba is None:
             return fn
-        if signature is None:
-            return numba.njit(cache=True)(fn)
-        return numba.njit(signature, cache=True)(fn)
+        dispatcher = numba.njit(cache=True)(fn)
+        if signature is not None:
+            _SIGNATURES[dispatcher] = signature
+        return dispatcher
 
     return decorate
+
+
+def ready(fn: Callable) -> Callable:
+    """`fn` with its declared signature compiled (or loaded from the cache), so that it can be
+    passed where compiled code takes a function of that type; returns `fn`."""
+    signature = _SIGNATURES.pop(fn, None) if ENABLED else None
+    if signature is not None:
+        fn.compile(signature)
+        # As njit(signature) does: calls then convert to this signature, never recompile.
+        fn.disable_compile()
+    return fn
 
 
 def python_twin(fn: Callable, replacements: dict[str, Callable]) -> Callable:

@@ -297,10 +297,10 @@ def _watch_saturation(history: np.ndarray, counters: np.ndarray, window: int, sa
 if compiled.ENABLED:
     _A, _I, _T = compiled.ARRAY, compiled.INT_ARRAY, compiled.TABLE
     _I32 = compiled.types.int32[::1]
-    _compiled_run_samples = compiled.numba.njit(compiled.types.int64(
+    _compiled_run_samples = jit(compiled.types.int64(
         compiled.KERNEL_TYPE, _A, _A, compiled.PLANT_STEP_TYPE, _I, _A, _T, _A, _A, _A, _A,
         _I, _A, _A, _T, _A, _A, _I, _A, _T, _T, _A, _I, _A, _A, _I32, _I32, _A,
-        compiled.types.int64), cache=True)(run_samples)
+        compiled.types.int64))(run_samples)
 else:  # pragma: no cover - exercised with NUMBA_DISABLE_JIT=1
     _compiled_run_samples = None
 
@@ -322,7 +322,7 @@ def _engine(controller: Controller) -> tuple[Callable, Callable, ControllerKerne
     """(loop, plant step, kernel): compiled with a compiled kernel, else the Python loop."""
     kernel = controller.kernel()
     if kernel is not None and compiled.ENABLED:
-        return _compiled_run_samples, mujoco_step, kernel
+        return compiled.ready(_compiled_run_samples), compiled.ready(mujoco_step), kernel
     if kernel is None:
         kernel = ControllerKernel(python_update(controller), np.zeros(0), np.zeros(0))
     return run_samples, mujoco_step, kernel
@@ -378,8 +378,9 @@ def simulate(bench: Bench, listener: Listener | None = None,
     controller_state = kernel.initial_state.copy()
     status, message = "completed", ""
     chunk = chunk_samples if listener is not None else COMPILED_CHUNK_SAMPLES
+    act_dyn = _circuit_callback(motor, circuit, layout)
     wall_start = time.perf_counter()
-    with callbacks.installed(act_dyn=_circuit_callback(motor, circuit, layout)) as warnings, \
+    with callbacks.installed(act_dyn=act_dyn) as warnings, \
             compiled.python_call(*plant_ints[:3], lambda: mujoco.mj_step(model, d)):
         try:
             ended, sent = RUNNING, 0

@@ -18,11 +18,11 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..compiled import jit, python_twin
+from ..compiled import jit, python_twin, ready
 from ..drivetrain import DrivetrainParameters
 from ..screw import LAW_FORM_SIZE, JointLaw, law_form, python_law
 from ..sensors import Measurement
@@ -146,8 +146,9 @@ class KernelController(Controller):
 
     def set_kernel(self, kernel: ControllerKernel) -> None:
         replacements = self.context.python_replacements()
-        self._kernel = kernel
-        self._update = python_twin(kernel.update, replacements) if replacements else kernel.update
+        self._kernel = replace(kernel, update=ready(kernel.update))
+        self._update = python_twin(kernel.update, replacements) if replacements \
+            else self._kernel.update
         self.reset()
 
     def kernel(self) -> ControllerKernel | None:
