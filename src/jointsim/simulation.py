@@ -21,17 +21,19 @@ by calling
 
 (`compiled.PLANT_STEP_SIGNATURE`): it must advance all four arrays in place by one time step
 from step number `step_index` with the drive holding `held_voltage_V` (raw: the circuit clamps
-it). `ints`, `reals` and `table` are the plant's own constants. `mujoco_step` is the MuJoCo plant:
-its arrays are views of the MjData, and it calls the C `mj_step` directly.
+it). `ints`, `reals` and `table` are the plant's own constants. A `Plant` bundles the step, its
+constants and arrays; `mujoco_plant` makes the MuJoCo one (`mujoco_step`: its arrays are views
+of the MjData, and it calls the C `mj_step` directly).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import ctypes
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import mujoco
@@ -318,14 +320,67 @@ def python_update(controller: Controller) -> Callable:
     return update
 
 
-def _engine(controller: Controller) -> tuple[Callable, Callable, ControllerKernel]:
-    """(loop, plant step, kernel): compiled with a compiled kernel, else the Python loop."""
+def _engine(controller: Controller) -> tuple[Callable, ControllerKernel]:
+    """(loop, kernel): compiled with a compiled kernel, else the Python loop."""
     kernel = controller.kernel()
     if kernel is not None and compiled.ENABLED:
-        return compiled.ready(_compiled_run_samples), compiled.ready(mujoco_step), kernel
+        return compiled.ready(_compiled_run_samples), kernel
     if kernel is None:
         kernel = ControllerKernel(python_update(controller), np.zeros(0), np.zeros(0))
-    return run_samples, mujoco_step, kernel
+    return run_samples, kernel
+
+
+@dataclass
+class Plant:
+    """A plant as `run_samples` sees it (see the module docstring): its step function with its
+    constants, its state arrays (`qpos`, `qvel`, `act`, `clock`, MuJoCo's coordinates), `failed`
+    (int32[1], > 0 once its numerics failed: MuJoCo's bad-acceleration warning count), the
+    voltage the drive holds at t = 0, and `running()`, the block within which it may be stepped
+    (it yields the warnings raised there, a `callbacks.WarningLog`)."""
+
+    step: Callable
+    ints: np.ndarray
+    reals: np.ndarray
+    table: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    act: np.ndarray
+    clock: np.ndarray
+    failed: np.ndarray
+    held_V: float
+    running: Callable[[], contextlib.AbstractContextManager[callbacks.WarningLog]]
+
+
+def mujoco_plant(bench: Bench, model: mujoco.MjModel, n_steps: int) -> Plant:
+    """The MuJoCo plant of `bench` on `model` (already set to the run's step and integrator),
+    at rest at t = 0 (preloaded if asked), its tool on the profile for `n_steps` steps."""
+    train = bench.drivetrain
+    drive = callbacks.ToolDrive(model, train.tool_joint, bench.profile, n_steps)
+    d = mujoco.MjData(model)
+    layout = mjlayout.derive(model)
+    held = initial_state(bench, d)
+    drive.start(d)
+    motor = train.motor_actuator
+    ints = np.array([mjlayout.function_address("mj_step"), model._address, d._address,
+                     d.ctrl[motor:].ctypes.data, d.qfrc_applied[drive.dof:].ctypes.data,
+                     drive.qpos, drive.dof], dtype=np.int64)
+    failed = mjlayout.scalar_view(
+        d._address + layout.warning_number
+        + layout.warning_stride * int(mujoco.mjtWarning.mjWARN_BADQACC), ctypes.c_int32)
+    p = train.parameters()
+    act_dyn = _circuit_callback(motor, ArmatureCircuit(
+        p.resistance_ohm, p.inductance_H, p.torque_constant_Nm_per_A, p.voltage_limit_V), layout)
+
+    @contextlib.contextmanager
+    def running() -> Iterator[callbacks.WarningLog]:
+        with callbacks.installed(act_dyn=act_dyn) as warnings, \
+                compiled.python_call(*ints[:3], lambda: mujoco.mj_step(model, d)):
+            yield warnings
+
+    return Plant(compiled.ready(mujoco_step) if compiled.ENABLED else mujoco_step, ints,
+                 np.array([drive.inertia_kgm2, drive.wn]), drive.table, d.qpos, d.qvel, d.act,
+                 mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double), failed,
+                 held, running)
 
 
 def simulate(bench: Bench, listener: Listener | None = None,
@@ -342,34 +397,20 @@ def simulate(bench: Bench, listener: Listener | None = None,
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
     substeps = run.substeps()
     n_samples = math.ceil(bench.profile.duration_s / (substeps * run.timestep_s) - 1e-9)
-    plant = train.parameters()
-    circuit = ArmatureCircuit(plant.resistance_ohm, plant.inductance_H,
-                              plant.torque_constant_Nm_per_A, plant.voltage_limit_V)
-    drive = callbacks.ToolDrive(model, train.tool_joint, bench.profile, n_samples * substeps)
+    plant = mujoco_plant(bench, model, n_samples * substeps)
+    params = train.parameters()
     spring_coef = tendon_coefficients(model, train.spring_tendon)  # hinges: dof = qpos
-    k_s = plant.spring_stiffness_Nm_per_rad
+    k_s = params.spring_stiffness_Nm_per_rad
     window = round(run.limit_cycle_window_s * run.control_rate_Hz)
-    d = mujoco.MjData(model)
-    layout = mjlayout.derive(model)
     rec = _Recorder(n_samples, substeps, model.nq, model.nv, bench.controller.telemetry_keys,
                     window)
-    rec.held[0] = initial_state(bench, d)
-    drive.start(d)
+    rec.held[0] = plant.held_V
     bench.controller.reset()
-    loop, plant_step, kernel = _engine(bench.controller)
-    motor = train.motor_actuator
-    plant_ints = np.array([mjlayout.function_address("mj_step"), model._address, d._address,
-                           d.ctrl[motor:].ctypes.data, d.qfrc_applied[drive.dof:].ctypes.data,
-                           drive.qpos, drive.dof], dtype=np.int64)
-    plant_reals = np.array([drive.inertia_kgm2, drive.wn])
-    clock = mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double)
-    bad_accel = mjlayout.scalar_view(
-        d._address + layout.warning_number
-        + layout.warning_stride * int(mujoco.mjtWarning.mjWARN_BADQACC), ctypes.c_int32)
+    loop, kernel = _engine(bench.controller)
     sensors = _sensor_sources(train, model)
     setup = np.array([substeps, run.delay_samples, n_samples, sensors["rotor_qpos"],
                       sensors["rotor_dof"], train.current_act, window], dtype=np.int64)
-    reals = np.array([k_s, plant.voltage_limit_V, run.divergence_error_Nm,
+    reals = np.array([k_s, params.voltage_limit_V, run.divergence_error_Nm,
                       train.transducer_stiffness_Nm_per_rad, sensors["length0"],
                       SATURATED_SHARE])
     draws = bench.sensors.draws(n_samples)
@@ -378,23 +419,21 @@ def simulate(bench: Bench, listener: Listener | None = None,
     controller_state = kernel.initial_state.copy()
     status, message = "completed", ""
     chunk = chunk_samples if listener is not None else COMPILED_CHUNK_SAMPLES
-    act_dyn = _circuit_callback(motor, circuit, layout)
     wall_start = time.perf_counter()
-    with callbacks.installed(act_dyn=act_dyn) as warnings, \
-            compiled.python_call(*plant_ints[:3], lambda: mujoco.mj_step(model, d)):
+    with plant.running() as warnings:
         try:
             ended, sent = RUNNING, 0
             while ended == RUNNING:
-                ended = loop(kernel.update, kernel.params, controller_state, plant_step,
-                             plant_ints, plant_reals, drive.table, d.qpos, d.qvel, d.act, clock,
-                             setup, reals, bench.sensors.form, draws, ideal_at_samples,
-                             spring_coef, sensors["transducer_qpos"],
+                ended = loop(kernel.update, kernel.params, controller_state, plant.step,
+                             plant.ints, plant.reals, plant.table, plant.qpos, plant.qvel,
+                             plant.act, plant.clock, setup, reals, bench.sensors.form, draws,
+                             ideal_at_samples, spring_coef, sensors["transducer_qpos"],
                              sensors["transducer_coef"], rec.fine, rec.control, telemetry,
-                             rec.counters, rec.held, rec.saturated, warnings.raised, bad_accel,
-                             rec.info, min(n_samples, rec.counters[0] + chunk))
+                             rec.counters, rec.held, rec.saturated, warnings.raised,
+                             plant.failed, rec.info, min(n_samples, rec.counters[0] + chunk))
                 if ended == RUNNING and listener is not None:
                     sent = _send_chunk(listener, bench, rec, spring_coef, k_s, sent)
-            status, message = _ending(ended, rec.info, warnings, run, plant.voltage_limit_V,
+            status, message = _ending(ended, rec.info, warnings, run, params.voltage_limit_V,
                                       window)
         except KeyboardInterrupt:
             status, message = "interrupted", "interrupted by the user"
