@@ -7,7 +7,7 @@ Measurement per sample.
 Two ways to write one:
 - plain Python: subclass `Controller`, implement `reset` and `update(measurement) -> volts`
   and fill `self.telemetry`; the simulation calls it once per sample (at Python speed);
-- compiled: subclass `KernelController` and give it a `ControllerKernel`, a numba function
+- compiled: subclass `KernelController` and `set_kernel` a `ControllerKernel`, a numba function
   `update(params, state, measurement, telemetry) -> volts` on float arrays (measurement order
   MEASUREMENT_ORDER, telemetry in `telemetry_keys` order) with its parameter and initial state
   arrays. The simulation loop then runs it compiled without returning to Python; the class's
