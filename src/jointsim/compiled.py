@@ -13,9 +13,11 @@ every controller rather than once per controller.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
-from collections.abc import Callable
+import types as pytypes
+from collections.abc import Callable, Iterator
 
 try:
     import numba
@@ -28,22 +30,64 @@ ENABLED = numba is not None and os.environ.get("NUMBA_DISABLE_JIT", "0") in ("",
 """True when functions decorated with `jit` are compiled."""
 
 
+_PYTHON_SOURCES: set[Callable] = set()
+"""The Python functions behind every `jit` function (for `python_twin`)."""
+
+
+_SIGNATURES: dict[Callable, object] = {}
+
+
 def jit(signature=None) -> Callable:
-    """Decorator: numba `njit(signature, cache=True)` if compiling, else the function itself."""
+    """Decorator: numba `njit(cache=True)` if compiling, else the function itself. A
+    `signature` is compiled on first need (`ready`), not at import."""
 
     def decorate(fn: Callable) -> Callable:
+        _PYTHON_SOURCES.add(fn)
         if numba is None:
             return fn
-        if signature is None:
-            return numba.njit(cache=True)(fn)
-        return numba.njit(signature, cache=True)(fn)
+        dispatcher = numba.njit(cache=True)(fn)
+        if signature is not None:
+            _SIGNATURES[dispatcher] = signature
+        return dispatcher
 
     return decorate
 
 
-def python_of(fn: Callable) -> Callable:
-    """The plain-Python function behind a `jit` function (itself when not compiled)."""
-    return getattr(fn, "py_func", fn)
+def ready(fn: Callable) -> Callable:
+    """`fn` with its declared signature compiled (or loaded from the cache), so that it can be
+    passed where compiled code takes a function of that type; returns `fn`."""
+    signature = _SIGNATURES.pop(fn, None) if ENABLED else None
+    if signature is not None:
+        fn.compile(signature)
+        # As njit(signature) does: calls then convert to this signature, never recompile.
+        fn.disable_compile()
+    return fn
+
+
+def python_twin(fn: Callable, replacements: dict[str, Callable]) -> Callable:
+    """`fn` (a `jit` function) executed as plain Python, with every `jit` function it calls,
+    directly or through others, also as Python, and the global names in `replacements` bound
+    to the given Python callables instead. This is how compiled code runs on a Python object
+    it cannot compile (e.g. a user's joint law replacing `law_torque`): the same source, not a
+    second copy."""
+    twins: dict[Callable, Callable] = {}
+
+    def twin(source: Callable) -> Callable:
+        if source in twins:
+            return twins[source]
+        namespace = dict(source.__globals__)
+        made = pytypes.FunctionType(source.__code__, namespace, source.__name__,
+                                    source.__defaults__, source.__closure__)
+        twins[source] = made
+        for name in source.__code__.co_names:
+            value = getattr(namespace.get(name), "py_func", namespace.get(name))
+            if name in replacements:
+                namespace[name] = replacements[name]
+            elif isinstance(value, pytypes.FunctionType) and value in _PYTHON_SOURCES:
+                namespace[name] = twin(value)
+        return made
+
+    return twin(getattr(fn, "py_func", fn))
 
 
 if numba is not None:
@@ -64,31 +108,53 @@ else:  # pragma: no cover
 _VOID2 = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
 
 
+_PYTHON_CALLS: dict[tuple[int, int, int], Callable[[], None]] = {}
+
+
 def call_c(function_address: int, first_address: int, second_address: int) -> None:
     """Call the C function `void f(void*, void*)` at `function_address` (e.g. MuJoCo's
-    `mj_step(const mjModel*, mjData*)`) with two addresses. Through ctypes in Python; as a
-    direct call in compiled code."""
-    _VOID2(function_address)(first_address, second_address)
+    `mj_step(const mjModel*, mjData*)`) with two addresses: a direct call in compiled code; in
+    Python the equivalent registered with `python_call`, else through ctypes."""
+    key = (int(function_address), int(first_address), int(second_address))
+    python = _PYTHON_CALLS.get(key)
+    if python is not None:
+        python()
+    else:
+        _VOID2(key[0])(key[1], key[2])
+
+
+@contextlib.contextmanager
+def python_call(function_address: int, first_address: int, second_address: int,
+                python: Callable[[], None]) -> Iterator[None]:
+    """Within the block, Python executions of `call_c` with these addresses call `python`
+    instead (e.g. the bindings' `mujoco.mj_step`, which turns a MuJoCo error or an exception in
+    a Python callback into a Python exception; through ctypes MuJoCo would end the process)."""
+    key = (int(function_address), int(first_address), int(second_address))
+    _PYTHON_CALLS[key] = python
+    try:
+        yield
+    finally:
+        del _PYTHON_CALLS[key]
 
 
 def double_at(address: int) -> float:
     """The C double stored at `address` (read through ctypes in Python, a load when compiled)."""
-    return ctypes.c_double.from_address(address).value
+    return ctypes.c_double.from_address(int(address)).value
 
 
 def pointer_at(address: int) -> int:
     """The pointer (as an integer) stored at `address`."""
-    return ctypes.c_int64.from_address(address).value
+    return ctypes.c_int64.from_address(int(address)).value
 
 
 def int_at(address: int) -> int:
     """The C int (32 bits) stored at `address`."""
-    return ctypes.c_int32.from_address(address).value
+    return ctypes.c_int32.from_address(int(address)).value
 
 
 def store_double(address: int, value: float) -> None:
     """Store a C double at `address`."""
-    ctypes.c_double.from_address(address).value = value
+    ctypes.c_double.from_address(int(address)).value = float(value)
 
 
 if numba is not None:
