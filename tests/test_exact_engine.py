@@ -102,7 +102,7 @@ def plain_python_run(scenario):
     controller without its kernel), as with NUMBA_DISABLE_JIT=1."""
     bench = build_bench(scenario)
     bench.controller.kernel = lambda: None
-    plant = dataclasses.replace(exact_plant(bench), step=compiled.python_of(exact_step))
+    plant = dataclasses.replace(exact_plant(bench), step=compiled.python_twin(exact_step, {}))
     return run_plant(bench, plant)
 
 

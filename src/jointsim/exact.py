@@ -205,7 +205,8 @@ def exact_plant(bench: Bench) -> Plant:
     reals = np.concatenate([[run.timestep_s, train.parameters().voltage_limit_V],
                             exact.phi.ravel(), exact.gamma, np.zeros(len(exact.gamma))])
     table = np.column_stack([exact.forcing, exact.tool_angle_rad[1:], exact.tool_speed_rad_s[1:]])
-    return Plant(step=exact_step, ints=ints, reals=reals, table=np.ascontiguousarray(table),
+    return Plant(step=compiled.ready(exact_step), ints=ints, reals=reals,
+                 table=np.ascontiguousarray(table),
                  qpos=d.qpos.copy(), qvel=d.qvel.copy(), act=d.act.copy(),
                  clock=np.zeros(1), failed=np.zeros(1, dtype=np.int32), held_V=held,
                  running=lambda: contextlib.nullcontext(callbacks.WarningLog()))
