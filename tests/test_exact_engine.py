@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 
 from jointsim import cli, compiled
 from jointsim.drivetrain import load_drivetrain
-from jointsim.exact import discretise, exact_plant, exact_step
+from jointsim.exact import discretise, exact_plant, exact_step, simulate_exact
 from jointsim.linearise import AffineBench, linearity
 from jointsim.runs import run_scenario
 from jointsim.scenario import MODELS_DIR, build_bench, load_scenario
@@ -201,3 +201,23 @@ def test_streamed_chunks_of_the_exact_engine_add_up_to_its_trace():
         for key, series in getattr(trace, table).items():
             joined = np.concatenate([getattr(chunk, table)[key] for chunk in chunks])
             assert np.array_equal(joined, series), key
+
+
+def test_the_torque_step_runs_on_the_scenarios_engine(monkeypatch):
+    from jointsim import exact
+    from jointsim.evaluation import StepSettings, run_torque_step
+
+    exact_runs = []
+    monkeypatch.setattr(exact, "simulate_exact",
+                        lambda bench, *args: exact_runs.append(bench) or simulate_exact(bench))
+    steps = {engine: run_torque_step(load_scenario(overrides=[f'run.engine="{engine}"',
+                                                              "sensors.noise=false"]),
+                                     StepSettings(duration_s=0.02))
+             for engine in ("mujoco", "exact")}
+    assert all(step["status"] == "completed" for step in steps.values())
+    assert len(exact_runs) == 1 and exact_runs[0].run.engine == "exact"
+    # the same response: rise and settling to one physics step, the same overshoot
+    for key, tolerance in (("rise_time_s", 2e-5), ("settling_time_s", 2e-5),
+                           ("overshoot_pct", 1e-3), ("final_error_Nm", 1e-3)):
+        assert abs(steps["exact"][key] - steps["mujoco"][key]) <= tolerance, key
+    assert 0.0 < steps["exact"]["rise_time_s"] < 0.01

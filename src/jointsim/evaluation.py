@@ -33,7 +33,7 @@ from .controllers import CONTROLLERS, build_controller
 from .design_cache import cached_controller
 from .errors import EXIT_FAILED, EXIT_OK, OutputError, ScenarioError
 from .metrics import R1_FRACTION, R2_LIMIT_DEG
-from .runs import check_creatable, json_safe, run_bench
+from .runs import check_creatable, json_safe, run_bench, simulate_on_engine
 from .scenario import (
     Scenario,
     build_bench,
@@ -43,7 +43,7 @@ from .scenario import (
     with_choices,
 )
 from .screw import CONSTANT
-from .simulation import Bench, simulate
+from .simulation import Bench
 from .tool import SpeedProfile
 from .workers import WorkerPool
 
@@ -391,7 +391,7 @@ def torque_step_bench(scenario: Scenario, settings: StepSettings) -> Bench:
 def run_torque_step(scenario: Scenario, settings: StepSettings) -> dict[str, Any]:
     """Simulate the torque step; the row holds the step metrics and the run's status."""
     bench = torque_step_bench(scenario, settings)
-    trace = simulate(bench)
+    trace = simulate_on_engine(bench)
     result = {"controller": scenario.controller, "rate_hz": scenario.run.control_rate_Hz,
               "delay_samples": scenario.run.delay_samples, "status": trace.status,
               "diverged": trace.status == "diverged", "from_Nm": settings.from_Nm,

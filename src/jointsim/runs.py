@@ -46,14 +46,22 @@ def run_scenario(scenario: Scenario, stream: Callable[[Bench], Listener] | None 
     return run_bench(scenario, bench, listener, chunk_samples)
 
 
+def simulate_on_engine(bench: Bench, listener: Listener | None = None,
+                       chunk_samples: int = 1000) -> Trace:
+    """The bench simulated by the engine its `[run] engine` names: MuJoCo (`simulation`) or the
+    exact engine (`exact`, imported and compiled only when used)."""
+    if bench.run.engine == "exact":
+        from .exact import simulate_exact
+
+        return simulate_exact(bench, listener, chunk_samples)
+    return simulate(bench, listener, chunk_samples)
+
+
 def run_bench(scenario: Scenario, bench: Bench, listener: Listener | None = None,
               chunk_samples: int = 1000) -> RunResult:
     """Simulate an already built (possibly modified) bench of `scenario` and compute the
     metrics."""
-    engine = simulate
-    if bench.run.engine == "exact":
-        from .exact import simulate_exact as engine  # imported (and compiled) only when used
-    trace = engine(bench, listener=listener, chunk_samples=chunk_samples)
+    trace = simulate_on_engine(bench, listener, chunk_samples)
     plant = bench.drivetrain.parameters()
     metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,
                               plant.spring_stiffness_Nm_per_rad, plant.voltage_limit_V)
