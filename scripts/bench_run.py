@@ -6,10 +6,11 @@ the same process: the same number of steps of the same MJCF, time step and integ
 callback, no controller and no recording (the faster of a Python loop of `mj_step` and one
 `mj_step(..., nstep=N)` call). Target: ratio <= 1.3.
 
-Also measured, each in a fresh process: the cold compilation cost (the first run with an empty
-numba cache, as after an install, minus a run with the cache filled) and, for comparison, the
-same controller run as a plain-Python controller (its `update` overridden, so the loop runs in
-Python).
+Also measured: the bare steps with the armature circuit kept (what the circuit's user
+dynamics cost MuJoCo itself); the same controller run as a plain-Python controller (its `update`
+overridden, so the loop runs in Python); and, each in a fresh process, the cold compilation
+cost (the first run with an empty numba cache, as after an install, minus a run with the cache
+filled).
 
     python scripts/bench_run.py [--repeat 3] [--set section.key=value ...] [--no-cold]
 """
@@ -47,6 +48,24 @@ def bare_steps_wall_s(xml_path: str, timestep_s: float, integrator: str, n_steps
     return min(loop, time.perf_counter() - start)
 
 
+def circuit_steps_wall_s(scenario, n_steps: int) -> float:
+    """The same steps with the armature circuit kept (user dynamics + the compiled callback),
+    still no controller, tool drive or recording: what the circuit itself costs MuJoCo."""
+    from jointsim import callbacks, mjlayout
+    from jointsim.drivetrain import load_drivetrain
+
+    train = load_drivetrain(scenario.drivetrain)
+    model = train.model
+    model.opt.timestep = scenario.run.timestep_s
+    model.opt.integrator = INTEGRATORS[scenario.run.integrator]
+    data = mujoco.MjData(model)
+    act_dyn = callbacks.compiled_circuit_dynamics(train.motor_actuator, mjlayout.derive(model))
+    with callbacks.installed(act_dyn=act_dyn):
+        start = time.perf_counter()
+        mujoco.mj_step(model, data, nstep=n_steps)
+        return time.perf_counter() - start
+
+
 def python_controller_wall_s(scenario) -> float:
     """The loop time with the same controller run as a plain-Python controller."""
     bench = build_bench(scenario)
@@ -79,7 +98,8 @@ def main() -> None:
     scenario = load_scenario(overrides=args.overrides)
     run = scenario.run
     run_scenario(scenario)  # compiled code loaded (or compiled) once before timing
-    best_run, best_bare, best_python, sim_time, steps = (float("inf"),) * 3 + (0.0, 0)
+    best_run, best_bare, best_circuit, best_python = (float("inf"),) * 4
+    sim_time, steps = 0.0, 0
     for _ in range(args.repeat):
         result = run_scenario(scenario)
         best_run = min(best_run, result.metrics["wall_time_s"])
@@ -87,12 +107,15 @@ def main() -> None:
         steps = len(result.trace.fine["time_s"]) - 1
         best_bare = min(best_bare, bare_steps_wall_s(str(scenario.drivetrain), run.timestep_s,
                                                      run.integrator, steps))
+        best_circuit = min(best_circuit, circuit_steps_wall_s(scenario, steps))
         best_python = min(best_python, python_controller_wall_s(scenario))
     print(f"scenario {scenario.name}: {steps} physics steps ({run.integrator}, "
           f"{run.timestep_s:g} s), {sim_time:.3f} s simulated")
     print(f"jointsim run loop : {best_run:.3f} s wall, real-time factor {sim_time / best_run:.2f}")
     print(f"bare mj_step      : {best_bare:.3f} s wall (same model, no callbacks)")
     print(f"ratio run / bare  : {best_run / best_bare:.2f}   (target <= 1.3)")
+    print(f"bare + circuit    : {best_circuit:.3f} s wall (ratio to bare "
+          f"{best_circuit / best_bare:.2f}: the circuit's own cost inside MuJoCo)")
     print(f"plain-Python controller loop: {best_python:.3f} s wall, "
           f"ratio to bare {best_python / best_bare:.1f}")
     if not args.no_cold:
