@@ -50,7 +50,10 @@ def run_bench(scenario: Scenario, bench: Bench, listener: Listener | None = None
               chunk_samples: int = 1000) -> RunResult:
     """Simulate an already built (possibly modified) bench of `scenario` and compute the
     metrics."""
-    trace = simulate(bench, listener=listener, chunk_samples=chunk_samples)
+    engine = simulate
+    if bench.run.engine == "exact":
+        from .exact import simulate_exact as engine  # imported (and compiled) only when used
+    trace = engine(bench, listener=listener, chunk_samples=chunk_samples)
     plant = bench.drivetrain.parameters()
     metrics = compute_metrics(trace, bench.profile, scenario.joint.final_target_Nm,
                               plant.spring_stiffness_Nm_per_rad, plant.voltage_limit_V)

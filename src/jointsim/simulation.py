@@ -60,6 +60,9 @@ class RunSettings:
 
     timestep_s: float = param(1e-5, unit="s", lo=1e-8, hi=1e-2, doc="physics step")
     integrator: str = param("RK4", choices=("RK4", "Euler", "implicitfast", "implicit"))
+    engine: str = param("mujoco", choices=("mujoco", "exact"),
+                        doc="mujoco: MuJoCo integrates the MJCF; exact: the exactly discretised "
+                            "linear model of a linear drivetrain (exact.py)")
     control_rate_Hz: float = param(20000.0, unit="Hz", lo=1.0, hi=1e7)
     delay_samples: int = param(1, lo=0, hi=1, doc="computation delay: 0 or 1 sample")
     seed: int = param(0, lo=0, hi=2**63 - 1, doc="seed of every random draw")
@@ -202,18 +205,39 @@ def mujoco_step(ints: np.ndarray, reals: np.ndarray, table: np.ndarray, qpos: np
 
 
 @jit()
+def _copy(target: np.ndarray, start: int, source: np.ndarray) -> None:
+    """target[start:start + len(source)] = source, element by element (a slice assignment
+    costs about 50 ns in compiled code, more than the copy of a few numbers)."""
+    for j in range(source.shape[0]):
+        target[start + j] = source[j]
+
+
+@jit()
 def _record_step(fine: np.ndarray, row: int, clock: np.ndarray, current: float, voltage: float,
                  qpos: np.ndarray, qvel: np.ndarray) -> None:
-    fine[row, 0], fine[row, 1], fine[row, 2] = clock[0], current, voltage
-    nq = qpos.shape[0]
-    fine[row, 3:3 + nq] = qpos
-    fine[row, 3 + nq:] = qvel
+    record = fine[row]
+    record[0], record[1], record[2] = clock[0], current, voltage
+    _copy(record, 3, qpos)
+    _copy(record, 3 + qpos.shape[0], qvel)
 
 
 @jit()
 def _torque_error(spring_coef: np.ndarray, qpos: np.ndarray, spring_k: float,
                   ideal_Nm: float) -> float:
-    return spring_coef @ qpos * spring_k - ideal_Nm
+    """For the divergence check only (the trace's torque is computed apart): a plain loop, as a
+    compiled dot of a few numbers calls BLAS (about 150 ns)."""
+    length = 0.0
+    for j in range(qpos.shape[0]):
+        length += spring_coef[j] * qpos[j]
+    return length * spring_k - ideal_Nm
+
+
+@jit()
+def _all_finite(values: np.ndarray) -> bool:
+    for value in values:
+        if not math.isfinite(value):
+            return False
+    return True
 
 
 def run_samples(update, controller_params: np.ndarray, controller_state: np.ndarray,
@@ -245,9 +269,9 @@ def run_samples(update, controller_params: np.ndarray, controller_state: np.ndar
         if delay == 0:
             held[0] = command
         row = control[sample]
-        row[:5] = measurement
+        _copy(row, 0, measurement)
         row[5] = command
-        row[6:] = telemetry
+        _copy(row, 6, telemetry)
         counters[3] = sample + 1
         applied = clamp_voltage(held[0], v_max)
         for _ in range(substeps):
@@ -261,7 +285,7 @@ def run_samples(update, controller_params: np.ndarray, controller_state: np.ndar
         error = _torque_error(spring_coef, qpos, reals[_SPRING_K], ideal_Nm[sample + 1])
         info[0], info[1] = clock[0], error
         if warned[0] != 0 or bad_accel[0] > 0 or not math.isfinite(error) \
-                or not np.all(np.isfinite(act)):
+                or not _all_finite(act):
             status = UNSTABLE
         elif abs(error) > reals[_BOUND]:
             status = BEYOND_BOUND
@@ -332,11 +356,11 @@ def _engine(controller: Controller) -> tuple[Callable, ControllerKernel]:
 
 @dataclass
 class Plant:
-    """A plant as `run_samples` sees it (see the module docstring): its step function with its
-    constants, its state arrays (`qpos`, `qvel`, `act`, `clock`, MuJoCo's coordinates), `failed`
-    (int32[1], > 0 once its numerics failed: MuJoCo's bad-acceleration warning count), the
-    voltage the drive holds at t = 0, and `running()`, the block within which it may be stepped
-    (it yields the warnings raised there, a `callbacks.WarningLog`)."""
+    """A plant for the loop (module docstring): its step function and constants, its state
+    arrays in MuJoCo's coordinates, `failed` (int32[1], > 0 once its numerics failed: the run
+    stops as unstable), the voltage the drive holds at t = 0, and `running()`, a context
+    manager around the run that yields its callbacks.WarningLog. `owners` keeps alive what the
+    raw addresses in `ints` point into."""
 
     step: Callable
     ints: np.ndarray
@@ -349,12 +373,28 @@ class Plant:
     failed: np.ndarray
     held_V: float
     running: Callable[[], contextlib.AbstractContextManager[callbacks.WarningLog]]
+    owners: tuple = ()
 
 
-def mujoco_plant(bench: Bench, model: mujoco.MjModel, n_steps: int) -> Plant:
-    """The MuJoCo plant of `bench` on `model` (already set to the run's step and integrator),
-    at rest at t = 0 (preloaded if asked), its tool on the profile for `n_steps` steps."""
-    train = bench.drivetrain
+def n_control_samples(bench: Bench) -> int:
+    """Control samples of a run: enough periods to cover the whole profile."""
+    period_s = bench.run.substeps() * bench.run.timestep_s
+    return math.ceil(bench.profile.duration_s / period_s - 1e-9)
+
+
+def mujoco_plant(bench: Bench) -> Plant:
+    """MuJoCo integrating the MJCF (`mujoco_step`): a copy of the model with the run's step and
+    integrator, the tool drive, the compiled (or Python) circuit callback, at rest (preloaded)."""
+    train, run = bench.drivetrain, bench.run
+    model = copy.deepcopy(train.model)
+    model.opt.timestep = run.timestep_s
+    model.opt.integrator = INTEGRATORS[run.integrator]
+    # The loop reads the sensors from the state itself: MuJoCo's sensor stage never runs.
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    n_steps = n_control_samples(bench) * run.substeps()
+    plant = train.parameters()
+    circuit = ArmatureCircuit(plant.resistance_ohm, plant.inductance_H,
+                              plant.torque_constant_Nm_per_A, plant.voltage_limit_V)
     drive = callbacks.ToolDrive(model, train.tool_joint, bench.profile, n_steps)
     d = mujoco.MjData(model)
     layout = mjlayout.derive(model)
@@ -364,12 +404,11 @@ def mujoco_plant(bench: Bench, model: mujoco.MjModel, n_steps: int) -> Plant:
     ints = np.array([mjlayout.function_address("mj_step"), model._address, d._address,
                      d.ctrl[motor:].ctypes.data, d.qfrc_applied[drive.dof:].ctypes.data,
                      drive.qpos, drive.dof], dtype=np.int64)
+    clock = mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double)
     failed = mjlayout.scalar_view(
         d._address + layout.warning_number
         + layout.warning_stride * int(mujoco.mjtWarning.mjWARN_BADQACC), ctypes.c_int32)
-    p = train.parameters()
-    act_dyn = _circuit_callback(motor, ArmatureCircuit(
-        p.resistance_ohm, p.inductance_H, p.torque_constant_Nm_per_A, p.voltage_limit_V), layout)
+    act_dyn = _circuit_callback(motor, circuit, layout)
 
     @contextlib.contextmanager
     def running() -> Iterator[callbacks.WarningLog]:
@@ -377,30 +416,32 @@ def mujoco_plant(bench: Bench, model: mujoco.MjModel, n_steps: int) -> Plant:
                 compiled.python_call(*ints[:3], lambda: mujoco.mj_step(model, d)):
             yield warnings
 
-    return Plant(compiled.ready(mujoco_step) if compiled.ENABLED else mujoco_step, ints,
-                 np.array([drive.inertia_kgm2, drive.wn]), drive.table, d.qpos, d.qvel, d.act,
-                 mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double), failed,
-                 held, running)
+    step = compiled.ready(mujoco_step) if compiled.ENABLED else mujoco_step
+    return Plant(step=step, ints=ints, reals=np.array([drive.inertia_kgm2, drive.wn]),
+                 table=drive.table, qpos=d.qpos, qvel=d.qvel, act=d.act, clock=clock,
+                 failed=failed, held_V=held, running=running, owners=(model, d))
 
 
 def simulate(bench: Bench, listener: Listener | None = None,
              chunk_samples: int = 200) -> Trace:
-    """Run the bench through the whole tool profile and return its trace.
+    """Run the bench through the whole tool profile on MuJoCo and return its trace.
 
     `listener`, if given, receives the trace in chunks of `chunk_samples` control samples while
     the run goes on (for live streaming), and the remainder at the end."""
+    return run_plant(bench, mujoco_plant(bench), listener, chunk_samples)
+
+
+def run_plant(bench: Bench, plant: Plant, listener: Listener | None = None,
+              chunk_samples: int = 200) -> Trace:
+    """Run the loop on `plant` through the whole tool profile and return the trace (see
+    `simulate`)."""
     train, run = bench.drivetrain, bench.run
-    model = copy.deepcopy(train.model)
-    model.opt.timestep = run.timestep_s
-    model.opt.integrator = INTEGRATORS[run.integrator]
-    # The loop reads the sensors from the state itself: MuJoCo's sensor stage never runs.
-    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    model = train.model
     substeps = run.substeps()
-    n_samples = math.ceil(bench.profile.duration_s / (substeps * run.timestep_s) - 1e-9)
-    plant = mujoco_plant(bench, model, n_samples * substeps)
-    params = train.parameters()
+    n_samples = n_control_samples(bench)
+    parameters = train.parameters()
     spring_coef = tendon_coefficients(model, train.spring_tendon)  # hinges: dof = qpos
-    k_s = params.spring_stiffness_Nm_per_rad
+    k_s = parameters.spring_stiffness_Nm_per_rad
     window = round(run.limit_cycle_window_s * run.control_rate_Hz)
     rec = _Recorder(n_samples, substeps, model.nq, model.nv, bench.controller.telemetry_keys,
                     window)
@@ -410,7 +451,7 @@ def simulate(bench: Bench, listener: Listener | None = None,
     sensors = _sensor_sources(train, model)
     setup = np.array([substeps, run.delay_samples, n_samples, sensors["rotor_qpos"],
                       sensors["rotor_dof"], train.current_act, window], dtype=np.int64)
-    reals = np.array([k_s, params.voltage_limit_V, run.divergence_error_Nm,
+    reals = np.array([k_s, parameters.voltage_limit_V, run.divergence_error_Nm,
                       train.transducer_stiffness_Nm_per_rad, sensors["length0"],
                       SATURATED_SHARE])
     draws = bench.sensors.draws(n_samples)
@@ -433,8 +474,8 @@ def simulate(bench: Bench, listener: Listener | None = None,
                              plant.failed, rec.info, min(n_samples, rec.counters[0] + chunk))
                 if ended == RUNNING and listener is not None:
                     sent = _send_chunk(listener, bench, rec, spring_coef, k_s, sent)
-            status, message = _ending(ended, rec.info, warnings, run, params.voltage_limit_V,
-                                      window)
+            status, message = _ending(ended, rec.info, warnings, run,
+                                      parameters.voltage_limit_V, window)
         except KeyboardInterrupt:
             status, message = "interrupted", "interrupted by the user"
         except Exception as exc:  # noqa: BLE001 - any failure keeps the partial trace
