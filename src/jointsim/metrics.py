@@ -1,5 +1,7 @@
 """Requirement metrics of a run, computed from the signals at every physics step.
 
+R0: before snug, |T_m - T_ideal| <= 1 % of T_final (a tool detecting snug from its own torque
+    sees these errors).
 R1: after snug, while the tool turns, |T_m - T_ideal| <= 1 % of T_final.
 R2: at standstill (tool speed zero, after the stop ramps) the motor holds the position the
     stopped screw demands: |theta - theta_r| <= 2 deg, with theta_r = theta_t + T_ideal / k_s.
@@ -15,6 +17,7 @@ from .tool import SpeedProfile
 from .trace import Trace
 from .units import rad_to_deg
 
+R0_FRACTION = 0.01
 R1_FRACTION = 0.01
 R2_LIMIT_DEG = 2.0
 STANDSTILL_SEGMENTS = ("pause", "final hold")
@@ -36,6 +39,23 @@ def r1_window(trace: Trace, profile: SpeedProfile) -> np.ndarray:
     return turning & ~_window(t, profile, STANDSTILL_SEGMENTS)
 
 
+def r0_window(trace: Trace, profile: SpeedProfile) -> np.ndarray:
+    """Physics steps before snug (the end of the snug slow-down)."""
+    return trace.fine["time_s"] < profile.segment("snug slowdown").end_s
+
+
+def hold_angle_error_rad(signals: dict[str, np.ndarray],
+                         spring_stiffness_Nm_per_rad: float) -> np.ndarray:
+    """theta - theta_r (rad), theta_r = theta_t + T_ideal / k_s: how far the motor is from where
+    the screw demands it (the R2 quantity, meaningful at standstill)."""
+    theta_r = signals["tool_angle_rad"] + signals["ideal_torque_Nm"] / spring_stiffness_Nm_per_rad
+    return signals["motor_angle_rad"] - theta_r
+
+
+def _max_abs(values: np.ndarray) -> float:
+    return float(np.abs(values).max()) if values.size else float("nan")
+
+
 def compute_metrics(trace: Trace, profile: SpeedProfile, final_target_Nm: float,
                     spring_stiffness_Nm_per_rad: float, voltage_limit_V: float) -> dict[str, Any]:
     """The metrics of metrics.json (units in every key)."""
@@ -43,12 +63,12 @@ def compute_metrics(trace: Trace, profile: SpeedProfile, final_target_Nm: float,
     error = trace.torque_error_Nm
     after_snug = r1_window(trace, profile)
     standstill = _window(f["time_s"], profile, STANDSTILL_SEGMENTS)
-    theta_r = f["tool_angle_rad"] + f["ideal_torque_Nm"] / spring_stiffness_Nm_per_rad
-    hold_error = np.abs(f["motor_angle_rad"] - theta_r)[standstill]
+    hold_error = hold_angle_error_rad(f, spring_stiffness_Nm_per_rad)[standstill]
     e1 = np.abs(error[after_snug])
-    max_error = float(e1.max()) if e1.size else float("nan")
+    max_error = _max_abs(e1)
+    max_error_before_snug = _max_abs(error[r0_window(trace, profile)])
     rms_error = float(np.sqrt(np.mean(e1**2))) if e1.size else float("nan")
-    standstill_deg = float(rad_to_deg(hold_error.max())) if hold_error.size else float("nan")
+    standstill_deg = float(rad_to_deg(_max_abs(hold_error)))
     command = trace.control["voltage_command_V"]
     complete = trace.status == "completed"
     wall = trace.extra.get("wall_time_s", float("nan"))
@@ -59,12 +79,14 @@ def compute_metrics(trace: Trace, profile: SpeedProfile, final_target_Nm: float,
         "max_torque_error_after_snug_Nm": max_error,
         "max_torque_error_pct": 100.0 * max_error / final_target_Nm,
         "rms_torque_error_after_snug_Nm": rms_error,
+        "max_torque_error_before_snug_Nm": max_error_before_snug,
         "standstill_max_angle_error_deg": standstill_deg,
         "peak_voltage_V": float(np.abs(f["voltage_V"]).max()),
         "voltage_saturation_fraction": float(np.mean(np.abs(command) >= voltage_limit_V))
         if command.size else 0.0,
         "peak_current_A": float(np.abs(f["current_A"]).max()),
         "peak_tool_torque_Nm": float(np.abs(f["spring_torque_Nm"]).max()),
+        "R0_pass": bool(complete and max_error_before_snug <= R0_FRACTION * final_target_Nm),
         "R1_pass": bool(complete and max_error <= R1_FRACTION * final_target_Nm),
         "R2_pass": bool(complete and standstill_deg <= R2_LIMIT_DEG),
         "sim_time_s": trace.sim_time_s,

@@ -1,0 +1,66 @@
+"""R0 (torque error before snug) on a hand-made trace, against a plain loop over the samples."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from jointsim.metrics import compute_metrics
+from jointsim.tool import SpeedProfile
+from jointsim.trace import Trace
+
+SNUG_S = 0.4  # end of the "snug slowdown" segment of the profile below
+T_FINAL = 50.0  # Nm: the R0 limit is 0.5 Nm
+
+
+def _trace(error_Nm: np.ndarray, t: np.ndarray) -> tuple[Trace, SpeedProfile]:
+    profile = SpeedProfile([("ramp up", 0.2, 0.0, 10.0), ("rundown", 0.1, 10.0, 10.0),
+                            ("snug slowdown", 0.1, 10.0, 5.0), ("first stage", 0.2, 5.0, 5.0),
+                            ("pause", 0.1, 0.0, 0.0), ("second stage", 0.3, 5.0, 5.0)])
+    ideal = np.full_like(t, 5.0)
+    zeros = np.zeros_like(t)
+    fine = {"time_s": t, "tool_angle_rad": zeros, "tool_speed_rad_s": zeros,
+            "tool_accel_rad_s2": zeros, "motor_angle_rad": (ideal + error_Nm) / 750.0,
+            "motor_speed_rad_s": zeros, "current_A": zeros, "voltage_V": zeros,
+            "spring_torque_Nm": ideal + error_Nm, "ideal_torque_Nm": ideal}
+    control = {"time_s": t, "voltage_command_V": zeros}
+    return Trace(fine=fine, control=control, control_index=np.arange(len(t)),
+                 qpos=np.zeros((len(t), 2)), events=profile.events()), profile
+
+
+def _max_before_snug(t: np.ndarray, error: np.ndarray) -> float:
+    """The R0 figure by hand: the largest |error| of the samples strictly before snug."""
+    peak = 0.0
+    for time_s, e in zip(t, error, strict=True):
+        if time_s < SNUG_S:
+            peak = max(peak, abs(e))
+    return peak
+
+
+@pytest.mark.parametrize("burst_Nm, passes", [(0.3, True), (-0.7, False)])
+def test_r0_is_the_largest_error_before_snug(burst_Nm, passes):
+    t = np.arange(10001) * 1e-4
+    rng = np.random.default_rng(3)
+    error = 0.05 * rng.standard_normal(t.size)
+    error[(t > 0.1) & (t < 0.102)] = burst_Nm   # before snug: counts for R0
+    error[(t >= 0.45) & (t < 0.46)] = 4.0        # after snug: R1's business, not R0's
+    trace, profile = _trace(error, t)
+    m = compute_metrics(trace, profile, T_FINAL, 750.0, 300.0)
+    expected = _max_before_snug(t, error)
+    assert expected == pytest.approx(abs(burst_Nm))
+    assert m["max_torque_error_before_snug_Nm"] == pytest.approx(expected, abs=1e-12)
+    assert m["R0_pass"] is passes
+    assert m["max_torque_error_after_snug_Nm"] == pytest.approx(4.0)  # R1 unaffected
+
+
+def test_r0_fails_on_an_incomplete_run_and_needs_samples_before_snug():
+    t = np.arange(10001) * 1e-4
+    trace, profile = _trace(np.zeros_like(t), t)
+    trace.status = "diverged"
+    assert compute_metrics(trace, profile, T_FINAL, 750.0, 300.0)["R0_pass"] is False
+    late = t[t >= SNUG_S]
+    trace, profile = _trace(np.zeros_like(late), late)
+    m = compute_metrics(trace, profile, T_FINAL, 750.0, 300.0)
+    assert math.isnan(m["max_torque_error_before_snug_Nm"]) and m["R0_pass"] is False
