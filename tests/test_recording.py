@@ -7,7 +7,9 @@ saturation and R1 events.
 
 from __future__ import annotations
 
+import colorsys
 import math
+import re
 import socket
 import subprocess
 from collections import defaultdict
@@ -313,24 +315,136 @@ def test_intervals_merge_only_short_gaps():
 
 # --------------------------------------------------------------------------- blueprint
 
-def test_blueprint_stored_with_the_layout(default_run):
-    _, out, _, _ = default_run
-    blueprint = read_store(out / recording.RRD_NAME, blueprint=True)
-    views = {}
-    for batches in blueprint.values():
+def _blueprint_views(rrd: Path) -> dict[str, dict]:
+    """Views of the stored blueprint by display name: class, origin and their properties
+    (aggregation default, y range, time range), read from the blueprint store."""
+    by_id: dict[str, dict] = defaultdict(dict)
+    for path, batches in read_store(rrd, blueprint=True).items():
+        parts = path.removeprefix("static:").strip("/").split("/")
+        if parts[0] != "view":
+            continue
+        view = by_id[parts[1]]
         for b in batches:
-            if "ViewBlueprint:display_name" in b.schema.names:
-                views[b.column("ViewBlueprint:display_name").to_pylist()[0][0]] = (
-                    b.column("ViewBlueprint:class_identifier").to_pylist()[0][0],
-                    b.column("ViewBlueprint:space_origin").to_pylist()[0][0])
-    assert views["torque"] == ("TimeSeries", "/torque")
-    assert views["torque error"] == ("TimeSeries", "/torque")
-    for name, origin in (("angles", "/angle"), ("speeds", "/speed"),
-                         ("electrical", "/electrical")):
-        assert views[name] == ("TimeSeries", origin)
-    assert views["torque over tool angle"] == ("2D", "/torque_angle")
-    assert views["events"] == ("TextLog", "/events")
-    assert [v for k, v in views.items() if k.startswith("drivetrain")] == [("3D", "/drivetrain")]
+            names = b.schema.names
+            for key, component in (("name", "ViewBlueprint:display_name"),
+                                   ("class", "ViewBlueprint:class_identifier"),
+                                   ("origin", "ViewBlueprint:space_origin"),
+                                   ("aggregation", "SeriesLines:aggregation_policy"),
+                                   ("y_range", "ScalarAxis:range"),
+                                   ("x_range", "TimeAxis:view_range")):
+                if component in names:
+                    view[key] = b.column(component).to_pylist()[0][0]
+    return {v["name"]: v for v in by_id.values() if "name" in v}
+
+
+def _panel_states(rrd: Path) -> dict[str, int]:
+    states = {}
+    for path, batches in read_store(rrd, blueprint=True).items():
+        for b in batches:
+            for component in ("PanelBlueprint:state", "TimePanelBlueprint:state"):
+                if component in b.schema.names:
+                    states[path.removeprefix("static:").strip("/")] = b.column(
+                        component).to_pylist()[0][0]
+    return states
+
+
+def test_blueprint_stored_with_the_layout(default_run):
+    result, out, _, _ = default_run
+    views = _blueprint_views(out / recording.RRD_NAME)
+    origin = {name: (v["class"], v["origin"]) for name, v in views.items()}
+    assert origin["verdict"] == ("TextDocument", "/verdict")
+    assert origin["torque [Nm]"] == ("TimeSeries", "/torque")
+    assert origin["torque error [Nm], limit +-1 % T_final"] == ("TimeSeries", "/torque")
+    for name, where in (("angles [rad]", "/angle"), ("speeds [rad/s]", "/speed"),
+                        ("electrical", "/electrical"),
+                        ("R2: motor - screw position [deg]", "/standstill")):
+        assert origin[name] == ("TimeSeries", where)
+    assert origin["torque over tool angle"] == ("2D", "/torque_angle")
+    assert origin["events"] == ("TextLog", "/events")
+    assert [v for k, v in origin.items() if k.startswith("drivetrain")] == [("3D", "/drivetrain")]
+    # rerun's blueprint and selection panels and its time panel start collapsed
+    collapsed = rr.blueprint.components.PanelState.Collapsed.value
+    states = _panel_states(out / recording.RRD_NAME)
+    assert {states[p] for p in ("blueprint_panel", "selection_panel", "time_panel")} == {collapsed}
+
+
+def test_plots_of_peaks_keep_the_extremes_and_the_band_is_readable(default_run):
+    """Error, torque and voltage views draw min and max of the samples on a pixel (not their
+    average); the error views have a fixed range around the +-1 % band; the zoomed views span
+    snug -> final stop."""
+    result, out, _, _ = default_run
+    views = _blueprint_views(out / recording.RRD_NAME)
+    extremes = {rr.components.AggregationPolicy.MinMax.value,
+                rr.components.AggregationPolicy.Off.value}
+    profile = result.bench.profile
+    snug, stop = (profile.segment(n).end_s for n in ("snug slowdown", "final stop"))
+    for zoom in ("", ", snug -> final stop"):
+        for name in ("torque [Nm]", "torque error [Nm], limit +-1 % T_final", "electrical"):
+            view = views[name + zoom]
+            assert view["aggregation"] in extremes, name + zoom
+            if zoom:  # covers snug -> final stop, not much more
+                start, end = view["x_range"]["start"], view["x_range"]["end"]
+                assert start <= ns(snug) < ns(stop) <= end
+                assert end - start < ns(1.5 * (stop - snug))
+        low, high = views["torque error [Nm], limit +-1 % T_final" + zoom]["y_range"]
+        assert -5 * 0.5 < low < -0.5 and 0.5 < high < 5 * 0.5  # the band at +-0.5 Nm inside
+
+
+def _verdict(store: dict) -> str:
+    batch = store["static:/verdict"][0]
+    return batch.column("TextDocument:text").to_pylist()[0][0]
+
+
+def _verdict_row(text: str, requirement: str) -> tuple[bool, float]:
+    """(passes, max error) of one requirement row of the verdict table."""
+    row = next(line for line in text.splitlines() if line.startswith(f"| {requirement} "))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    return "FAIL" not in cells[1], float(cells[2].split()[0])
+
+
+def test_verdict_panel_says_what_metrics_json_says(default_run):
+    import json
+
+    result, out, _, store = default_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    text = _verdict(store)
+    for requirement, key in (("R0", "max_torque_error_before_snug_Nm"),
+                             ("R1", "max_torque_error_after_snug_Nm"),
+                             ("R2", "standstill_max_angle_error_deg")):
+        passes, value = _verdict_row(text, requirement)
+        assert passes is metrics[f"{requirement}_pass"], requirement
+        assert value == pytest.approx(metrics[key], abs=5e-4), requirement
+    assert not metrics["R1_pass"] and text.startswith("**NOK**")  # the PID run fails R1
+    for label, key, unit in (("peak voltage", "peak_voltage_V", "V"),
+                             ("peak current", "peak_current_A", "A"),
+                             ("peak tool torque", "peak_tool_torque_Nm", "Nm"),
+                             ("rms error after snug", "rms_torque_error_after_snug_Nm", "Nm")):
+        found = re.search(rf"{label} ([-0-9.]+) {unit}", text)
+        assert found and float(found.group(1)) == pytest.approx(metrics[key], rel=1e-3), label
+
+
+def test_peak_markers_are_the_metrics_peaks(default_run):
+    """The error plots mark the largest |T_m - T_ideal| before and after snug, found on the
+    physics steps: the same numbers as metrics.json's R0 and R1 figures."""
+    result, _, _, store = default_run
+    t, peaks = scalars(store, "/torque/peaks")
+    snug = result.bench.profile.segment("snug slowdown").end_s
+    assert len(peaks) == 2 and t[0] < ns(snug) <= t[1]
+    np.testing.assert_allclose(np.abs(peaks), [result.metrics["max_torque_error_before_snug_Nm"],
+                                               result.metrics["max_torque_error_after_snug_Nm"]],
+                               rtol=1e-12)
+
+
+def test_r2_view_in_degrees(default_run):
+    """The R2 series: motor angle - (tool angle + T_ideal / k_s), in degrees, from trace.csv."""
+    result, _, csv, store = default_run
+    t, hold = scalars(store, "/standstill/hold_error_deg")
+    np.testing.assert_array_equal(t, ns(csv["time_s"]))
+    expected = np.degrees(csv["motor_angle_rad"] - csv["tool_angle_rad"]
+                          - csv["ideal_torque_Nm"] / 750.0)
+    np.testing.assert_allclose(hold, expected, rtol=0, atol=1e-9)
+    _, upper = scalars(store, "/standstill/r2_limit/upper")
+    assert np.all(upper == 2.0)
 
 
 # --------------------------------------------------------------------------- 3D drivetrain
@@ -425,11 +539,37 @@ def test_comparison_puts_each_run_under_its_prefix(default_run, three_body_run, 
         np.testing.assert_array_equal(t, ns(csv["time_s"]))
         np.testing.assert_array_equal(error, csv["torque_error_Nm"])
         assert f"/{label}/drivetrain/spring_twist" in store and f"/{label}/events" in store
-    blueprint = read_store(target, blueprint=True)
-    names = {b.column("ViewBlueprint:display_name").to_pylist()[0][0]
-             for batches in blueprint.values() for b in batches
-             if "ViewBlueprint:display_name" in b.schema.names}
-    assert {"torque error, all runs", "spring torque, all runs"} <= names
+    views = _blueprint_views(target)
+    assert {"torque error [Nm], all runs", "spring torque [Nm], all runs", "voltage [V], all runs",
+            "torque error [Nm], all runs, snug -> final stop"} <= set(views)
+    # the verdicts side by side, one per run, named by the run
+    assert {(views[label]["class"], views[label]["origin"]) for label in labels} == {
+        ("TextDocument", f"/{label}/verdict") for label in labels}
+    # each run its own colours, none of them the neutral grey of T_ideal
+    colors = {label: static_color(store, f"/{label}/torque/error") for label in labels}
+    ideal = static_color(store, f"/{labels[0]}/torque/ideal")
+    assert len(set(colors.values())) == len(labels) and ideal not in colors.values()
+    assert len(set(ideal[:3])) == 1  # grey: r = g = b
+    for label in labels:
+        same_run = [static_color(store, f"/{label}/{p}") for p in ("torque/spring",
+                                                                    "electrical/voltage")]
+        others = [c for other, c in colors.items() if other != label]
+        for color in same_run:  # a run's own shades: nearer its error's hue than other runs'
+            own = hue_distance(color, colors[label])
+            assert all(own < hue_distance(color, c) for c in others), label
+
+
+def hue_distance(a: tuple[int, ...], b: tuple[int, ...]) -> float:
+    """Angle between two colours' hues, in turns (0 .. 0.5)."""
+    ha, hb = (colorsys.rgb_to_hsv(*(np.array(c[:3]) / 255.0))[0] for c in (a, b))
+    return min(abs(ha - hb), 1 - abs(ha - hb))
+
+
+def static_color(store: dict, path: str) -> tuple[int, ...]:
+    """The last static SeriesLines colour of an entity (RGBA)."""
+    batches = [b for b in store[f"static:{path}"] if "SeriesLines:colors" in b.schema.names]
+    packed = batches[-1].column("SeriesLines:colors").to_pylist()[0][0]
+    return tuple(int(packed) >> shift & 0xFF for shift in (24, 16, 8, 0))
 
 
 def test_compare_without_recording_is_a_clear_error(tmp_path, capsys):

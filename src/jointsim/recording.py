@@ -36,7 +36,15 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from .errors import JointsimError
-from .metrics import R1_FRACTION, r1_window
+from .metrics import (
+    R0_FRACTION,
+    R1_FRACTION,
+    R2_LIMIT_DEG,
+    compute_metrics,
+    hold_angle_error_rad,
+    r0_window,
+    r1_window,
+)
 from .screw import JointLaw
 from .simulation import Bench
 from .tool import SpeedProfile
@@ -51,6 +59,15 @@ TWIST_GAIN = 10.0
 """The spring fibres in the 3D view show the twist magnified this many times."""
 MERGE_GAP_S = 1e-3
 """Saturation or R1 violation intervals closer than this (s) are reported as one event."""
+TORQUE_COLORMAP = np.array([[33, 102, 172], [77, 175, 74], [255, 127, 0], [215, 25, 28]],
+                           dtype=float)
+"""Spring colour from |T_m| = 0 (blue) over green and orange to T_final (red), evenly spaced."""
+LEGEND_STEPS = 5
+"""Boxes of the spring's colour legend (0 .. T_final)."""
+LEGEND_OFFSET = 0.6
+"""The legend stands this fraction of the model's size beside it."""
+CAMERA_DISTANCE = 1.7
+"""Eye distance in radii of the model's bounding sphere (fits a ~50 deg field of view)."""
 
 
 class RecordingError(JointsimError):
@@ -70,35 +87,38 @@ class Series:
 
 
 TABLE_SERIES = (
-    Series("torque/spring", "spring_torque_Nm", "spring torque T_m [Nm]", (31, 119, 180)),
-    Series("torque/ideal", "ideal_torque_Nm", "ideal torque T_ideal [Nm]", (255, 127, 14)),
-    Series("torque/error", "torque_error_Nm", "error T_m - T_ideal [Nm]", (214, 39, 40)),
-    Series("angle/tool", "tool_angle_rad", "tool angle [rad]", (44, 160, 44)),
-    Series("angle/motor", "motor_angle_rad", "motor angle [rad]", (31, 119, 180)),
-    Series("angle/reference", "reference_motor_angle_rad", "reference motor angle [rad]",
-           (148, 103, 189)),
-    Series("speed/tool", "tool_speed_rad_s", "tool speed [rad/s]", (44, 160, 44)),
-    Series("speed/motor", "motor_speed_rad_s", "motor speed [rad/s]", (31, 119, 180)),
-    Series("electrical/current", "current_A", "armature current [A]", (23, 190, 207)),
-    Series("electrical/voltage", "voltage_V", "applied voltage [V]", (188, 189, 34)),
+    Series("torque/spring", "spring_torque_Nm", "T_m (spring)", (31, 119, 180)),
+    Series("torque/ideal", "ideal_torque_Nm", "T_ideal", (70, 70, 70)),
+    Series("torque/error", "torque_error_Nm", "T_m - T_ideal", (214, 39, 40)),
+    Series("angle/tool", "tool_angle_rad", "tool", (44, 160, 44)),
+    Series("angle/motor", "motor_angle_rad", "motor", (31, 119, 180)),
+    Series("angle/reference", "reference_motor_angle_rad", "reference", (148, 103, 189)),
+    Series("speed/tool", "tool_speed_rad_s", "tool", (44, 160, 44)),
+    Series("speed/motor", "motor_speed_rad_s", "motor", (31, 119, 180)),
+    Series("electrical/current", "current_A", "current [A]", (23, 190, 207)),
+    Series("electrical/voltage", "voltage_V", "voltage [V]", (188, 189, 34)),
 )
-"""The trace.csv columns (control instants), from `Trace.control_table()`."""
+"""The trace.csv columns (control instants), from `Trace.control_table()`. Legends stay short
+(the unit is in the view's title) so that they cover little of the plot."""
 
 CONTROL_SERIES = (
-    Series("electrical/voltage_command", "voltage_command_V", "voltage command [V]",
-           (140, 86, 75)),
-    Series("sensors/current", "measured_current_A", "measured current [A]", (23, 190, 207)),
-    Series("sensors/motor_angle", "measured_motor_angle_rad", "measured motor angle [rad]",
+    Series("electrical/voltage_command", "voltage_command_V", "command [V]", (140, 86, 75)),
+    Series("sensors/current", "measured_current_A", "current [A]", (23, 190, 207)),
+    Series("sensors/motor_angle", "measured_motor_angle_rad", "motor angle [rad]",
            (31, 119, 180)),
-    Series("sensors/motor_speed", "measured_motor_speed_rad_s", "measured motor speed [rad/s]",
-           (31, 119, 180)),
-    Series("sensors/spring_torque", "measured_spring_torque_Nm", "measured spring torque [Nm]",
-           (31, 119, 180)),
+    Series("sensors/motor_speed", "measured_motor_speed_rad_s", "motor speed [rad/s]",
+           (44, 160, 44)),
+    Series("sensors/spring_torque", "measured_spring_torque_Nm", "spring torque [Nm]",
+           (214, 39, 40)),
 )
 """Control-sample signals from `Trace.control`; every other key there is controller telemetry."""
 
+HOLD_ERROR = Series("standstill/hold_error_deg", "", "motor - screw position", (31, 119, 180))
+"""theta - (theta_t + T_ideal / k_s) in degrees at the control instants: the R2 quantity."""
+
 NOT_TELEMETRY = {"time_s"} | {s.column for s in CONTROL_SERIES}
-LIMIT_COLOR = (127, 127, 127)
+LIMIT_COLOR = (150, 150, 150)
+PEAK_COLOR = (0, 0, 0)
 
 
 def telemetry_keys(control: dict[str, np.ndarray]) -> list[str]:
@@ -208,11 +228,58 @@ def run_events(trace: Trace, profile: SpeedProfile, final_target_Nm: float,
     return sorted(found, key=lambda e: e.time_s)
 
 
+# --------------------------------------------------------------------------- verdict
+
+def _figure(value: float | None, unit: str, digits: int = 3) -> str:
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    return f"{value:.{digits}f} {unit}"
+
+
+def _pass(ok: bool) -> str:
+    return "pass" if ok else "**FAIL**"
+
+
+def verdict_text(metrics: dict[str, Any], final_target_Nm: float) -> str:
+    """The verdict panel (markdown): R0, R1, R2 with their max error against the limit, and the
+    key figures of metrics.json, formatted from the same metrics dictionary."""
+    m = metrics
+    r0_limit = _figure(R0_FRACTION * final_target_Nm, "Nm", 2)
+    r1_limit = _figure(R1_FRACTION * final_target_Nm, "Nm", 2)
+    result = "OK" if m["R0_pass"] and m["R1_pass"] and m["R2_pass"] else "NOK"
+    lines = [
+        f"**{result}**, run {m['status']}" + (f" ({m['message']})" if m["message"] else "")
+        + f"; rms error after snug {_figure(m['rms_torque_error_after_snug_Nm'], 'Nm')}, "
+        f"peak tool torque {_figure(m['peak_tool_torque_Nm'], 'Nm', 2)}, "
+        f"peak voltage {_figure(m['peak_voltage_V'], 'V', 1)} (saturated "
+        f"{_figure(100 * m['voltage_saturation_fraction'], '%', 1)} of samples), "
+        f"peak current {_figure(m['peak_current_A'], 'A', 1)}",
+        "",
+        "| requirement | verdict | max error | limit |",
+        "|---|---|---|---|",
+        f"| R0 before snug, abs(T_m - T_ideal) | {_pass(m['R0_pass'])} | "
+        f"{_figure(m['max_torque_error_before_snug_Nm'], 'Nm')} | {r0_limit} |",
+        f"| R1 after snug, abs(T_m - T_ideal) | {_pass(m['R1_pass'])} | "
+        f"{_figure(m['max_torque_error_after_snug_Nm'], 'Nm')} "
+        f"({_figure(m['max_torque_error_pct'], '%', 2)} of T_final) | {r1_limit} |",
+        f"| R2 standstill, motor - screw position | {_pass(m['R2_pass'])} | "
+        f"{_figure(m['standstill_max_angle_error_deg'], 'deg')} | "
+        f"{_figure(R2_LIMIT_DEG, 'deg', 1)} |",
+    ]
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------- torque over angle
 
 CHART_W, CHART_H = 160.0, 100.0
 """Size of the torque-over-angle chart in 2D view units (the axes are drawn by us)."""
-CURVE_COLORS = {"ideal": (255, 127, 14), "spring": (31, 119, 180)}
+CHART_MARGIN_LEFT, CHART_MARGIN_BOTTOM, CHART_MARGIN_TOP = 20.0, 20.0, 12.0
+"""Room left of, below and above the chart frame for the tick labels and the axis titles."""
+LABEL_HALF_HEIGHT = 3.5
+"""Half a label's height in chart units when the chart fills its default view."""
+CURVE_COLORS = {"ideal": (70, 70, 70), "spring": (31, 119, 180)}
+AXIS_COLOR, GRID_COLOR = (90, 90, 90), (175, 175, 175)
+"""Mid greys: readable on the viewer's light and dark themes."""
 
 
 def _nice_step(span: float, ticks: int = 6) -> float:
@@ -250,17 +317,19 @@ class TorqueAngleChart:
         y_ticks = np.arange(0.0, self.y1 + 1e-9, y_step)
         frame = [[0, 0], [CHART_W, 0], [CHART_W, CHART_H], [0, CHART_H], [0, 0]]
         grid = [self._vertical(x) for x in x_ticks] + [self._horizontal(y) for y in y_ticks]
-        rec.log(f"{root}/frame", rr.LineStrips2D([frame], colors=[(200, 200, 200)], radii=0.25),
+        rec.log(f"{root}/frame", rr.LineStrips2D([frame], colors=[AXIS_COLOR], radii=0.3),
                 static=True)
-        rec.log(f"{root}/grid", rr.LineStrips2D(grid, colors=[(90, 90, 90)], radii=0.08),
+        rec.log(f"{root}/grid", rr.LineStrips2D(grid, colors=[GRID_COLOR], radii=0.12),
                 static=True)
-        positions = [self._vertical(x)[0] + [0.0, 4.0] for x in x_ticks]
-        positions += [self._horizontal(y)[0] - [8.0, 0.0] for y in y_ticks]
+        # rerun draws a point's label centred *below* the point: the y tick labels are put half
+        # a label height above their grid line, the titles below the tick labels.
+        positions = [self._vertical(x)[0] + [0.0, 1.0] for x in x_ticks]
+        positions += [self._horizontal(y)[0] - [9.0, LABEL_HALF_HEIGHT] for y in y_ticks]
         labels = [f"{x:g}" for x in x_ticks] + [f"{y:g}" for y in y_ticks]
-        positions += [[CHART_W / 2, CHART_H + 10.0], [-8.0, -6.0]]
+        positions += [[CHART_W / 2, CHART_H + 10.0], [8.0, -CHART_MARGIN_TOP]]
         labels += ["tool angle after snug [deg]", "torque [Nm]"]
         rec.log(f"{root}/labels", rr.Points2D(positions, labels=labels, radii=0.01,
-                                              colors=[(220, 220, 220)], show_labels=True),
+                                              colors=[AXIS_COLOR], show_labels=True),
                 static=True)
 
     def _vertical(self, x_deg: float) -> np.ndarray:
@@ -326,16 +395,49 @@ def _axial_extent(model: mujoco.MjModel, data: mujoco.MjData, body: int,
     return (lo, hi) if lo <= hi else None
 
 
-def camera(model: mujoco.MjModel) -> rrb.EyeControls3D:
-    """The MJCF's own free camera (<visual><global azimuth elevation>) around the model's
-    centre, at 1.2 x its extent (MuJoCo's stat.center and stat.extent)."""
+def geom_box(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame (min, max) corners of every geom's box at qpos = 0 (planes excluded: they are
+    infinite to MuJoCo)."""
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for g in range(model.ngeom):
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+            continue
+        rot = data.geom_xmat[g].reshape(3, 3)
+        center = data.geom_xpos[g] + rot @ model.geom_aabb[g, :3]
+        half = np.abs(rot) @ model.geom_aabb[g, 3:]
+        lo, hi = np.minimum(lo, center - half), np.maximum(hi, center + half)
+    if not np.all(np.isfinite(lo)):
+        lo, hi = np.full(3, -0.05), np.full(3, 0.05)
+    return lo, hi
+
+
+def view_direction(model: mujoco.MjModel) -> np.ndarray:
+    """Unit vector the MJCF's free camera looks along (<visual><global azimuth elevation>)."""
     azimuth = math.radians(model.vis.global_.azimuth)
     elevation = math.radians(model.vis.global_.elevation)
-    forward = np.array([math.cos(elevation) * math.cos(azimuth),
-                        math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
-    center = np.array(model.stat.center)
-    return rrb.EyeControls3D(position=center - 1.2 * model.stat.extent * forward,
+    return np.array([math.cos(elevation) * math.cos(azimuth),
+                     math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
+
+
+def camera(model: mujoco.MjModel) -> rrb.EyeControls3D:
+    """The MJCF's own free camera direction, aimed at the centre of the geoms and far enough
+    for them (and the colour legend beside them) to fill the view."""
+    forward = view_direction(model)
+    lo, hi = geom_box(model)
+    center = 0.5 * (lo + hi)
+    radius = 0.5 * float(np.linalg.norm(hi - lo)) * (1.0 + LEGEND_OFFSET)
+    return rrb.EyeControls3D(position=center - CAMERA_DISTANCE * radius * forward,
                              look_target=center, eye_up=[0.0, 0.0, 1.0])
+
+
+def torque_colors(torque_Nm: np.ndarray, final_target_Nm: float) -> np.ndarray:
+    """RGBA (uint8) of the spring by |T_m| / T_final on TORQUE_COLORMAP (clipped at T_final)."""
+    fraction = np.clip(np.abs(np.asarray(torque_Nm, dtype=float)) / final_target_Nm, 0.0, 1.0)
+    stops = np.linspace(0.0, 1.0, len(TORQUE_COLORMAP))
+    rgb = np.column_stack([np.interp(fraction, stops, TORQUE_COLORMAP[:, c]) for c in range(3)])
+    return np.column_stack([np.rint(rgb), np.full(len(rgb), 255)]).astype(np.uint8)
 
 
 class DrivetrainScene:
@@ -395,6 +497,8 @@ class DrivetrainScene:
     def log_static(self, rec: rr.RecordingStream, root: str) -> None:
         m = self.model
         rec.log(root, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._log_labels(rec, root)
+        self._log_legend(rec, root)
         for g in range(m.ngeom):
             shape = _geom_archetype(m, g)
             if shape is None:
@@ -405,6 +509,45 @@ class DrivetrainScene:
             rec.log(path, rr.Transform3D(translation=m.geom_pos[g],
                                          quaternion=_xyzw(m.geom_quat[g])), static=True)
             rec.log(path, shape, static=True)
+
+    def _log_labels(self, rec: rr.RecordingStream, root: str) -> None:
+        """Each body's name beside its geoms (in the body frame, so it turns with the body)."""
+        m = self.model
+        for body, path in zip(self.bodies, self.body_paths, strict=True):
+            geoms = np.flatnonzero(m.geom_bodyid == body)
+            reach = max((float(np.linalg.norm(m.geom_pos[g][:2]) + np.max(m.geom_aabb[g, 3:5]))
+                         for g in geoms), default=0.0)
+            rec.log(f"{root}/{path}/name", rr.Points3D([[reach * 1.1, 0.0, 0.0]], radii=1e-4,
+                                                        labels=[m.body(body).name or path],
+                                                        colors=[AXIS_COLOR], show_labels=True),
+                    static=True)
+
+    def _log_legend(self, rec: rr.RecordingStream, root: str) -> None:
+        """The spring's colour scale: LEGEND_STEPS boxes beside the model, from |T_m| = 0 at one
+        end of the model to T_final at the other, labelled in Nm."""
+        lo, hi = geom_box(self.model)
+        size = float(np.linalg.norm(hi - lo))
+        side = self._side()
+        start = 0.5 * (lo + hi) - 0.5 * (hi - lo) @ self.direction * self.direction
+        base = start + LEGEND_OFFSET * size * side
+        length = float((hi - lo) @ self.direction)
+        steps = np.arange(LEGEND_STEPS)
+        centers = base + ((steps + 0.5) / LEGEND_STEPS * length)[:, None] * self.direction
+        torques = steps / (LEGEND_STEPS - 1) * self.final
+        half = np.abs(self.direction) * 0.5 * length / LEGEND_STEPS + 0.03 * size * (
+            1 - np.abs(self.direction))
+        labels = [f"{t:g} Nm" + (" = T_final" if i == LEGEND_STEPS - 1 else "")
+                  for i, t in enumerate(torques)]
+        rec.log(f"{root}/spring_legend", rr.Boxes3D(centers=centers, half_sizes=[half],
+                                                    colors=torque_colors(torques, self.final),
+                                                    labels=labels, show_labels=True,
+                                                    fill_mode="solid"), static=True)
+
+    def _side(self) -> np.ndarray:
+        """Unit vector across the view, normal to the spring axis (the legend's side)."""
+        side = np.cross(self.direction, -view_direction(self.model))
+        norm = np.linalg.norm(side)
+        return side / norm if norm > 1e-9 else self.u
 
     def log_frames(self, rec: rr.RecordingStream, root: str, times_s: np.ndarray,
                    qpos: np.ndarray) -> None:
@@ -432,6 +575,14 @@ class DrivetrainScene:
                                           colors=colors.repeat(self.FIBRES, axis=0))
         rec.send_columns(f"{root}/spring_twist", indexes=index,
                          columns=columns.partition([self.FIBRES] * n))
+        a, b = self.ends_world
+        lo, hi = geom_box(m)
+        where = 0.5 * (a + b) - 0.3 * float(np.linalg.norm(hi - lo)) * self._side()
+        labels = [f"T_m {self.k_s * x:.1f} Nm, twist {math.degrees(x):.2f} deg" for x in twist]
+        rec.send_columns(f"{root}/spring_torque", indexes=index, columns=rr.Points3D.columns(
+            positions=np.tile(where, (n, 1)), labels=labels, radii=np.full(n, 1e-4),
+            colors=np.tile(AXIS_COLOR, (n, 1)),
+            show_labels=np.ones(n, dtype=bool)).partition([1] * n))
 
     def _fibres(self, angle_a: np.ndarray, twist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(n, FIBRES, POINTS, 3) fibre points and (n, 4) colours."""
@@ -442,10 +593,7 @@ class DrivetrainScene:
         a, b = self.ends_world
         axial = a + s[:, None] * (b - a)
         ring = self.radius * (np.cos(psi)[..., None] * self.u + np.sin(psi)[..., None] * self.v)
-        fraction = np.clip(np.abs(twist) * self.k_s / self.final, 0.0, 1.0)[:, None]
-        low, high = np.array([60, 120, 230, 255]), np.array([230, 40, 30, 255])
-        colors = (low + fraction * (high - low)).astype(np.uint8)
-        return axial[None, None] + ring, colors
+        return axial[None, None] + ring, torque_colors(twist * self.k_s, self.final)
 
 
 # --------------------------------------------------------------------------- the recorder
@@ -468,6 +616,7 @@ class RunRecorder:
         plant = bench.drivetrain.parameters()
         self.v_max, self.k_s = plant.voltage_limit_V, plant.spring_stiffness_Nm_per_rad
         self.snug_s = bench.profile.segment("snug slowdown").end_s
+        self.marks = Marks.of(bench, final_target_Nm)
         self.period_s = bench.run.substeps() * bench.run.timestep_s
         self.frame_stride = max(1, round(FRAME_PERIOD_S / self.period_s))
         self.samples_seen = 0
@@ -485,10 +634,10 @@ class RunRecorder:
         rec, p = self.rec, self.path
         for s in TABLE_SERIES + CONTROL_SERIES:
             rec.log(p(s.path), rr.SeriesLines(colors=[s.color], names=[s.name]), static=True)
-        band = f"R1 band +-{R1_FRACTION * 100:g} % T_final"
-        for side in ("upper", "lower"):
+        for side, sign in (("upper", "+"), ("lower", "-")):
+            band = f"R1 {sign}{R1_FRACTION * 100:g} % T_final"
             rec.log(p(f"torque/r1_band/{side}"), rr.SeriesLines(colors=[LIMIT_COLOR],
-                                                                names=[f"{band} ({side})"]),
+                                                                names=[band]),
                     static=True)
             rec.log(p(f"electrical/voltage_limit/{side}"),
                     rr.SeriesLines(colors=[LIMIT_COLOR], names=[f"voltage limit ({side})"]),
@@ -496,6 +645,16 @@ class RunRecorder:
         rec.log(p("torque/events"), rr.SeriesPoints(colors=[(255, 215, 0)], markers=["diamond"],
                                                     marker_sizes=[8.0], names=["events"]),
                 static=True)
+        rec.log(p("torque/peaks"), rr.SeriesPoints(colors=[PEAK_COLOR], markers=["cross"],
+                                                   marker_sizes=[6.0],
+                                                   names=["max error (R0, R1)"]), static=True)
+        rec.log(p(HOLD_ERROR.path), rr.SeriesLines(colors=[HOLD_ERROR.color],
+                                                   names=[HOLD_ERROR.name]), static=True)
+        for side in ("upper", "lower"):
+            rec.log(p(f"standstill/r2_limit/{side}"),
+                    rr.SeriesLines(colors=[LIMIT_COLOR], names=[f"R2 limit ({side})"]),
+                    static=True)
+        rec.log(p(MARKS_PATH), self.marks.as_components(), static=True)
         self.chart.log_axes(rec, p("torque_angle").rstrip("/"))
         self.scene.log_static(rec, p("drivetrain").rstrip("/"))
 
@@ -510,6 +669,8 @@ class RunRecorder:
             _send_scalars(rec, p(s.path), t, table[s.column])
         for s in CONTROL_SERIES:
             _send_scalars(rec, p(s.path), t, chunk.control[s.column])
+        hold = np.degrees(hold_angle_error_rad(table, self.k_s))
+        _send_scalars(rec, p(HOLD_ERROR.path), t, hold)
         for key in telemetry_keys(chunk.control):
             if key not in self._styled_telemetry:
                 rec.log(p(f"controller/{key}"), rr.SeriesLines(names=[key]), static=True)
@@ -530,6 +691,8 @@ class RunRecorder:
         for side, sign in (("upper", 1.0), ("lower", -1.0)):
             _send_scalars(self.rec, self.path(f"electrical/voltage_limit/{side}"), ends,
                           np.full(2, sign * self.v_max))
+            _send_scalars(self.rec, self.path(f"standstill/r2_limit/{side}"), ends,
+                          np.full(2, sign * R2_LIMIT_DEG))
         if t[-1] >= self.snug_s:
             band = np.array([max(t[0], self.snug_s), t[-1]])
             for side, sign in (("upper", 1.0), ("lower", -1.0)):
@@ -560,7 +723,15 @@ class RunRecorder:
                               columns=columns.partition([1] * len(strips)))
 
     def finish(self, trace: Trace) -> list[Event]:
-        """Log the events of the whole run; returns them."""
+        """Log the events, the verdict and the error peaks of the whole run; returns the events.
+        The verdict comes from the same `compute_metrics` as metrics.json."""
+        plant = self.bench.drivetrain.parameters()
+        metrics = compute_metrics(trace, self.bench.profile, self.final, self.k_s,
+                                  plant.voltage_limit_V)
+        self.rec.log(self.path("verdict"), rr.TextDocument(verdict_text(metrics, self.final),
+                                                           media_type="text/markdown"),
+                     static=True)
+        self._log_peaks(trace)
         events = run_events(trace, self.bench.profile, self.final, self.v_max)
         if not events:
             return events
@@ -573,32 +744,141 @@ class RunRecorder:
         _send_scalars(self.rec, self.path("torque/events"), times, marker)
         return events
 
+    def _log_peaks(self, trace: Trace) -> None:
+        """The largest |T_m - T_ideal| before and after snug, found on the physics steps (the
+        metrics' R0 and R1 figures), as markers on the error plots."""
+        t, error = trace.fine["time_s"], trace.torque_error_Nm
+        peaks = []
+        for window in (r0_window(trace, self.bench.profile), r1_window(trace, self.bench.profile)):
+            if window.any():
+                inside = np.flatnonzero(window)
+                peaks.append(inside[np.argmax(np.abs(error[inside]))])
+        if peaks:
+            _send_scalars(self.rec, self.path("torque/peaks"), t[peaks], error[peaks])
+
 
 # --------------------------------------------------------------------------- blueprints
 
-def _time_series(origin: str, contents: Sequence[str], name: str) -> rrb.TimeSeriesView:
-    return rrb.TimeSeriesView(origin=origin, contents=list(contents), name=name)
+AGGREGATION = rr.components.AggregationPolicy.MinMax
+"""How a time series view draws the samples that fall on one pixel: their min and max, so that a
+plotted peak is the sample's peak (the default, averaging, halves a one-sample spike)."""
+ERROR_RANGE = 3.0
+"""The error views show +-ERROR_RANGE x the R1 limit, so the band is always readable."""
+R2_RANGE = 1.5
+"""The R2 view shows +-R2_RANGE x the R2 limit."""
+ZOOM_MARGIN_S = 5e-3
+"""The zoomed views start this long before snug and end this long after the final stop (s)."""
+MARKS_PATH = "marks"
 
 
-def run_views(prefix: str = "", title: str = "", eye: rrb.EyeControls3D | None = None
-              ) -> rrb.Container:
-    """The default layout of one run: torque and error on top, then angle, speed, electrical;
-    on the right the 3D drivetrain, the torque-over-angle chart and events / sensors /
+@dataclass(frozen=True)
+class Marks:
+    """What the layout needs from the run: snug (s), the end of the final stop (s) and the R1
+    limit (Nm). Also logged (static, `marks`), so a comparison can lay out runs it only reads."""
+
+    snug_s: float
+    final_stop_s: float
+    r1_limit_Nm: float
+
+    @classmethod
+    def of(cls, bench: Bench, final_target_Nm: float) -> Marks:
+        profile = bench.profile
+        stop = next((s.end_s for s in profile.segments if s.name == "final stop"),
+                    profile.duration_s)
+        return cls(profile.segment("snug slowdown").end_s, stop, R1_FRACTION * final_target_Nm)
+
+    def as_components(self) -> rr.AnyValues:
+        return rr.AnyValues(snug_s=self.snug_s, final_stop_s=self.final_stop_s,
+                            r1_limit_Nm=self.r1_limit_Nm)
+
+    @classmethod
+    def read(cls, chunks: Sequence[Any]) -> Marks | None:
+        """The marks logged in a recording's chunks (None in a recording without them)."""
+        for chunk in chunks:
+            if chunk.is_static and str(chunk.entity_path).strip("/") == MARKS_PATH:
+                batch = chunk.to_record_batch()
+                values = {}
+                for name in ("snug_s", "final_stop_s", "r1_limit_Nm"):
+                    column = next(c for c in batch.schema.names if c.split(":")[-1] == name)
+                    values[name] = float(batch.column(column).to_pylist()[0][0])
+                return cls(**values)
+        return None
+
+    @staticmethod
+    def spanning(marks: Sequence[Marks | None]) -> Marks | None:
+        """One set of marks for runs shown together: the earliest snug, the latest stop."""
+        known = [m for m in marks if m is not None]
+        if not known:
+            return None
+        return Marks(min(m.snug_s for m in known), max(m.final_stop_s for m in known),
+                     min(m.r1_limit_Nm for m in known))
+
+    def zoom(self) -> tuple[float, float]:
+        return self.snug_s - ZOOM_MARGIN_S, self.final_stop_s + ZOOM_MARGIN_S
+
+
+def _time_series(origin: str, contents: Sequence[str], name: str,
+                 y_range: tuple[float, float] | None = None,
+                 x_range: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
+    """A time series view with min/max aggregation and the legend in the top left corner (where
+    the torque, angle and speed curves start low); optional fixed y and time ranges."""
+    axis_x = None
+    if x_range is not None:
+        axis_x = rrb.TimeAxis(view_range=rr.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seconds=x_range[0]),
+            end=rrb.TimeRangeBoundary.absolute(seconds=x_range[1])))
+    return rrb.TimeSeriesView(
+        origin=origin, contents=list(contents), name=name,
+        defaults=[rr.SeriesLines.from_fields(aggregation_policy=AGGREGATION)],
+        plot_legend=rrb.PlotLegend(corner="LeftTop"),
+        axis_y=rrb.ScalarAxis(range=y_range) if y_range is not None else None,
+        axis_x=axis_x)
+
+
+def _error_range(marks: Marks | None) -> tuple[float, float] | None:
+    return None if marks is None else (-ERROR_RANGE * marks.r1_limit_Nm,
+                                       ERROR_RANGE * marks.r1_limit_Nm)
+
+
+def _signal_views(r: str, marks: Marks | None, zoomed: bool) -> list[rrb.TimeSeriesView]:
+    """Torque, torque error (with the R1 band and the R0/R1 peaks) and electrical views of the
+    run under root `r`, over the whole run or zoomed on snug -> final stop."""
+    x_range = marks.zoom() if zoomed and marks is not None else None
+    where = ", snug -> final stop" if zoomed else ""
+    return [
+        _time_series(f"{r}torque", ["$origin/spring", "$origin/ideal", "$origin/events"],
+                     f"torque [Nm]{where}", x_range=x_range),
+        _time_series(f"{r}torque", ["$origin/error", "$origin/r1_band/**", "$origin/peaks"],
+                     f"torque error [Nm], limit +-1 % T_final{where}", _error_range(marks),
+                     x_range),
+        _time_series(f"{r}electrical", ["$origin/**"], f"electrical{where}", x_range=x_range),
+    ]
+
+
+def _verdict_view(r: str, name: str = "verdict") -> rrb.TextDocumentView:
+    return rrb.TextDocumentView(origin=f"{r}verdict", name=name)
+
+
+def run_views(prefix: str = "", title: str = "", eye: rrb.EyeControls3D | None = None,
+              marks: Marks | None = None) -> rrb.Container:
+    """The default layout of one run: the verdict on top; below, the whole run (torque, error,
+    electrical, then R2 / angles / speeds tabs), the same zoomed on snug -> final stop (with
+    `marks`), and the 3D drivetrain, the torque-over-angle chart and events / sensors /
     controller tabs."""
     r = _entity_prefix(prefix)
-    series = rrb.Vertical(
-        _time_series(f"{r}torque", ["$origin/spring", "$origin/ideal", "$origin/events"],
-                     "torque"),
-        _time_series(f"{r}torque", ["$origin/error", "$origin/r1_band/**"], "torque error"),
-        _time_series(f"{r}angle", ["$origin/**"], "angles"),
-        _time_series(f"{r}speed", ["$origin/**"], "speeds"),
-        _time_series(f"{r}electrical", ["$origin/**"], "electrical"),
-        row_shares=[3, 2, 2, 2, 2],
-    )
+    r2_range = (-R2_RANGE * R2_LIMIT_DEG, R2_RANGE * R2_LIMIT_DEG)
+    whole = rrb.Vertical(
+        *_signal_views(r, marks, zoomed=False),
+        rrb.Tabs(_time_series(f"{r}standstill", ["$origin/**"],
+                              "R2: motor - screw position [deg]", r2_range),
+                 _time_series(f"{r}angle", ["$origin/**"], "angles [rad]"),
+                 _time_series(f"{r}speed", ["$origin/**"], "speeds [rad/s]")),
+        row_shares=[3, 4, 3, 3])
     chart = rrb.Spatial2DView(
         origin=f"{r}torque_angle", name="torque over tool angle",
-        visual_bounds=rrb.VisualBounds2D(x_range=[-20.0, CHART_W + 10.0],
-                                         y_range=[-12.0, CHART_H + 15.0]),
+        visual_bounds=rrb.VisualBounds2D(x_range=[-CHART_MARGIN_LEFT, CHART_W + 4.0],
+                                         y_range=[-CHART_MARGIN_TOP - 2.0,
+                                                  CHART_H + CHART_MARGIN_BOTTOM]),
         time_ranges=[rrb.VisibleTimeRange(TIMELINE, start=rrb.TimeRangeBoundary.infinite(),
                                           end=rrb.TimeRangeBoundary.cursor_relative())])
     side = rrb.Vertical(
@@ -608,31 +888,49 @@ def run_views(prefix: str = "", title: str = "", eye: rrb.EyeControls3D | None =
         rrb.Tabs(rrb.TextLogView(origin=f"{r}events", name="events"),
                  _time_series(f"{r}sensors", ["$origin/**"], "sensors"),
                  _time_series(f"{r}controller", ["$origin/**"], "controller / observer")),
-        row_shares=[2, 2, 2],
-    )
-    return rrb.Horizontal(series, side, column_shares=[3, 2], name=title or None)
+        row_shares=[3, 3, 2])
+    columns: list[rrb.Container] = [whole]
+    if marks is not None:
+        columns.append(rrb.Vertical(*_signal_views(r, marks, zoomed=True), row_shares=[3, 4, 3]))
+    body = rrb.Horizontal(*columns, side)
+    return rrb.Vertical(_verdict_view(r), body, row_shares=[1, 4], name=title or None)
 
 
-def run_blueprint(model: mujoco.MjModel | None = None) -> rrb.Blueprint:
-    """The blueprint of one run; with the drivetrain model, the 3D view starts at its camera."""
+def run_blueprint(model: mujoco.MjModel | None = None, marks: Marks | None = None
+                  ) -> rrb.Blueprint:
+    """The blueprint of one run; with the drivetrain model, the 3D view starts at a camera
+    fitted to it; with the run's `marks`, the error views have a fixed range and the zoomed
+    column exists. Rerun's own side and time panels start collapsed."""
     eye = camera(model) if model is not None else None
-    return rrb.Blueprint(run_views(eye=eye), collapse_panels=False)
+    return rrb.Blueprint(run_views(eye=eye, marks=marks), collapse_panels=True)
 
 
-def comparison_blueprint(labels: Sequence[str]) -> rrb.Blueprint:
-    """Errors and torques of all runs overlaid, then one tab per run with its usual layout."""
+def comparison_blueprint(labels: Sequence[str], marks: Marks | None = None) -> rrb.Blueprint:
+    """The verdicts side by side; errors, torques and voltages of all runs overlaid (whole run
+    and zoomed on snug -> final stop); then one tab per run with its usual layout."""
     roots = [_entity_prefix(label) for label in labels]
+
+    def overlays(zoomed: bool) -> rrb.Vertical:
+        x_range = marks.zoom() if zoomed and marks is not None else None
+        where = ", snug -> final stop" if zoomed else ""
+        return rrb.Vertical(
+            _time_series("/", [f"{r}torque/error" for r in roots]
+                         + [f"{roots[0]}torque/r1_band/**"] + [f"{r}torque/peaks" for r in roots],
+                         f"torque error [Nm], all runs{where}", _error_range(marks), x_range),
+            _time_series("/", [f"{r}torque/spring" for r in roots] + [f"{roots[0]}torque/ideal"],
+                         f"spring torque [Nm], all runs{where}", x_range=x_range),
+            _time_series("/", [f"{r}electrical/voltage" for r in roots],
+                         f"voltage [V], all runs{where}", x_range=x_range),
+            row_shares=[4, 3, 3])
+
+    columns = [overlays(False)] + ([overlays(True)] if marks is not None else [])
     overlay = rrb.Vertical(
-        _time_series("/", [f"{r}torque/error" for r in roots] + [f"{roots[0]}torque/r1_band/**"],
-                     "torque error, all runs"),
-        _time_series("/", [f"{r}torque/spring" for r in roots] + [f"{roots[0]}torque/ideal"],
-                     "spring torque, all runs"),
-        _time_series("/", [f"{r}electrical/voltage" for r in roots], "voltage, all runs"),
+        rrb.Horizontal(*[_verdict_view(r, label) for r, label in zip(roots, labels, strict=True)]),
+        rrb.Horizontal(*columns),
         rrb.TextLogView(origin="/", contents=[f"{r}events" for r in roots], name="events"),
-        row_shares=[3, 3, 2, 2], name="overlay",
-    )
-    tabs = [overlay] + [run_views(label, title=label) for label in labels]
-    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=False)
+        row_shares=[2, 6, 2], name="overlay")
+    tabs = [overlay] + [run_views(label, title=label, marks=marks) for label in labels]
+    return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=True)
 
 
 # --------------------------------------------------------------------------- streams and files
@@ -650,7 +948,8 @@ def write_recording(bench: Bench, trace: Trace, final_target_Nm: float, path: Pa
     """Write the recording of a finished run (all of its trace as one chunk) to `path`."""
     rec = new_stream(name)
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec.save(path, default_blueprint=run_blueprint(bench.drivetrain.model))
+    rec.save(path, default_blueprint=run_blueprint(bench.drivetrain.model,
+                                                   Marks.of(bench, final_target_Nm)))
     recorder = RunRecorder(rec, bench, final_target_Nm)
     recorder(trace)
     events = recorder.finish(trace)
@@ -678,30 +977,45 @@ def rrd_of(path: Path) -> Path:
     return rrd
 
 
+RUN_FAMILIES = (
+    ((8, 69, 148), (49, 130, 189), (107, 174, 214)),     # blues
+    ((0, 109, 44), (49, 163, 84), (116, 196, 118)),      # greens
+    ((84, 39, 143), (117, 107, 177), (158, 154, 200)),   # purples
+    ((166, 54, 3), (230, 85, 13), (253, 141, 60)),       # oranges
+    ((1, 108, 89), (28, 144, 153), (103, 169, 207)),     # teals
+    ((152, 0, 67), (221, 28, 119), (223, 101, 176)),     # magentas
+)
+"""One colour family per run in a comparison: (error, T_m, voltage) in dark, mid, light shades.
+T_ideal and the limits stay neutral grey; no family is red, which is kept for nothing else."""
+
+
 def compare_runs(paths: Sequence[Path], out: Path) -> list[str]:
     """One recording with each run's recording under its own prefix (the run folder's name);
-    returns the prefixes. Runs keep their layout; their errors get one colour per run."""
+    returns the prefixes. Runs keep their layout; each run gets its own colour family."""
     if not paths:
         raise RecordingError("compare: give at least one run folder or .rrd file")
     taken: set[str] = set()
     sources = [(rrd_of(Path(p)), _run_label(Path(p), taken)) for p in paths]
     labels = [label for _, label in sources]
-    rec = new_stream("comparison: " + ", ".join(labels))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    rec.save(out, default_blueprint=comparison_blueprint(labels))
-    palette = [(214, 39, 40), (31, 119, 180), (44, 160, 44), (255, 127, 14), (148, 103, 189),
-               (140, 86, 75), (227, 119, 194), (23, 190, 207)]
-    for i, (rrd, label) in enumerate(sources):
+    recordings = []
+    for rrd, _ in sources:
         try:
-            chunks = RrdReader(rrd).stream().to_chunks()
+            recordings.append(RrdReader(rrd).stream().to_chunks())
         except Exception as exc:  # noqa: BLE001 - rerun raises several types for bad files
             raise RecordingError(f"{rrd}: not a readable rerun recording: {exc}") from None
+    marks = Marks.spanning([Marks.read(chunks) for chunks in recordings])
+    rec = new_stream("comparison: " + ", ".join(labels))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rec.save(out, default_blueprint=comparison_blueprint(labels, marks))
+    for i, (chunks, label) in enumerate(zip(recordings, labels, strict=True)):
         rec.send_chunks(c.with_entity_path(f"/{label}{c.entity_path}") for c in chunks)
-        color = palette[i % len(palette)]
-        for series, what in (("torque/error", "error"), ("torque/spring", "T_m"),
-                             ("electrical/voltage", "voltage")):
-            rec.log(f"/{label}/{series}", rr.SeriesLines(colors=[color],
-                                                         names=[f"{label}: {what}"]),
+        family = RUN_FAMILIES[i % len(RUN_FAMILIES)]
+        for series, what, color in (("torque/error", "error", family[0]),
+                                    ("torque/spring", "T_m", family[1]),
+                                    ("electrical/voltage", "voltage", family[2]),
+                                    ("torque/peaks", "max error", family[0])):
+            style = (rr.SeriesPoints if series == "torque/peaks" else rr.SeriesLines)
+            rec.log(f"/{label}/{series}", style(colors=[color], names=[f"{label}: {what}"]),
                     static=True)
     rec.flush()
     rec.disconnect()
