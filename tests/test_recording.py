@@ -510,6 +510,65 @@ def test_spring_fibres_show_the_magnified_twist(default_run):
     assert np.ptp(turn) > 0.5  # visible: tens of degrees over the run
 
 
+def _static_labels(store: dict, path: str, archetype: str = "Points3D") -> list[str]:
+    batches = [b for b in store[f"static:{path}"] if f"{archetype}:labels" in b.schema.names]
+    return batches[-1].column(f"{archetype}:labels").to_pylist()[0]
+
+
+def test_3d_bodies_labelled_and_spring_torque_shown(three_body_run):
+    """Every body carries its name; the spring's label at each frame gives T_m of trace.csv."""
+    _, _, csv, store, _ = three_body_run
+    for body in ("rotor_body", "flange_body", "tool_body", "bit_body"):
+        assert _static_labels(store, f"/drivetrain/bodies/{body}/name") == [body]
+    t, labels = column(store["/drivetrain/spring_torque"], "Points3D:labels")
+    rows = np.searchsorted(ns(csv["time_s"]), t)
+    shown = np.array([float(re.match(r"T_m (\S+) Nm", x[0]).group(1)) for x in labels])
+    np.testing.assert_allclose(shown, csv["spring_torque_Nm"][rows], atol=0.051)
+
+
+def test_spring_colour_scale_and_its_legend(default_run):
+    """Blue at 0, red at T_final (and beyond); the legend labels 0 .. T_final in Nm and its boxes
+    have the colours the fibres take at those torques."""
+    result, _, csv, store = default_run
+    assert _static_labels(store, "/drivetrain/spring_legend/labels") == [
+        "0 Nm", "12.5 Nm", "25 Nm", "37.5 Nm", "50 Nm = T_final"]
+    batches = [b for b in store["static:/drivetrain/spring_legend"]
+               if "Boxes3D:colors" in b.schema.names]
+    legend = [int(c) for c in batches[-1].column("Boxes3D:colors").to_pylist()[0]]
+    blue, red = 0x2166ACFF, 0xD7191CFF  # (33, 102, 172) and (215, 25, 28), opaque
+    assert legend[0] == blue and legend[-1] == red and len(set(legend)) == 5
+    t, colors = column(store["/drivetrain/spring_twist"], "LineStrips3D:colors")
+    torque = csv["spring_torque_Nm"][np.searchsorted(ns(csv["time_s"]), t)]
+    first = np.array([int(c[0]) for c in colors])
+    assert np.all(first[torque >= 50.0] == red) and (torque >= 50.0).any()
+    # rundown (T_m near the 5 Nm prevailing torque): a tenth of the way up the scale, i.e. 30 %
+    # of the way from blue (33, 102, 172) to green (77, 175, 74), the first third of the scale
+    low = np.abs(torque - 5.0) < 0.2
+    rgb = np.array([[c >> 24 & 0xFF, c >> 16 & 0xFF, c >> 8 & 0xFF] for c in first[low]])
+    fraction = 3 * np.abs(torque[low]) / 50.0
+    expected = np.array([33, 102, 172]) + fraction[:, None] * np.array([44, 73, -98])
+    assert low.sum() > 50
+    np.testing.assert_allclose(rgb, expected, atol=1.0)
+
+
+def test_camera_fits_the_model():
+    """From the blueprint's eye, every corner of the model's box lies within 35 deg of the view
+    axis (inside a usual field of view), and the model is not a speck (> 8 deg)."""
+    from jointsim.drivetrain import load_drivetrain
+
+    model = load_drivetrain(Path(__file__).resolve().parents[1] / "models" / "test_joint.xml").model
+    eye = recording.camera(model)
+    position = np.array(eye.position.as_arrow_array().to_pylist()[0])
+    target = np.array(eye.look_target.as_arrow_array().to_pylist()[0])
+    lo, hi = recording.geom_box(model)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    axis = (target - position) / np.linalg.norm(target - position)
+    rays = (corners - position) / np.linalg.norm(corners - position, axis=1)[:, None]
+    angles = np.degrees(np.arccos(np.clip(rays @ axis, -1, 1)))
+    assert angles.max() < 35.0 and angles.max() > 8.0
+
+
 def test_torque_angle_curve_maps_the_csv_points(default_run):
     """The chart strips hold the (tool angle, T_ideal) points of trace.csv after the chart's
     left edge, mapped linearly: recover the linear map and check it on every point."""

@@ -14,7 +14,8 @@ What is logged at which rate:
 - the 3D drivetrain and the torque-over-angle curve at FRAME_PERIOD_S (1 kHz), enough for
   playback; a viewer shows at most a few hundred frames per second.
 - events once: profile segment ends (snug, targets, stops), voltage saturation and R1 violation
-  intervals (from the signals, at the end of the run).
+  intervals (from the signals, at the end of the run); then, static, the verdict (from the same
+  `compute_metrics` as metrics.json) and the R0 / R1 peaks found on the physics steps.
 
 The entity layout is described in README.md, section "Recordings (rerun)".
 """
@@ -64,9 +65,9 @@ TORQUE_COLORMAP = np.array([[33, 102, 172], [77, 175, 74], [255, 127, 0], [215, 
 """Spring colour from |T_m| = 0 (blue) over green and orange to T_final (red), evenly spaced."""
 LEGEND_STEPS = 5
 """Boxes of the spring's colour legend (0 .. T_final)."""
-LEGEND_OFFSET = 0.6
+LEGEND_OFFSET = 0.4
 """The legend stands this fraction of the model's size beside it."""
-CAMERA_DISTANCE = 1.7
+CAMERA_DISTANCE = 1.25
 """Eye distance in radii of the model's bounding sphere (fits a ~50 deg field of view)."""
 
 
@@ -273,9 +274,9 @@ def verdict_text(metrics: dict[str, Any], final_target_Nm: float) -> str:
 
 CHART_W, CHART_H = 160.0, 100.0
 """Size of the torque-over-angle chart in 2D view units (the axes are drawn by us)."""
-CHART_MARGIN_LEFT, CHART_MARGIN_BOTTOM, CHART_MARGIN_TOP = 20.0, 20.0, 12.0
+CHART_MARGIN_LEFT, CHART_MARGIN_BOTTOM, CHART_MARGIN_TOP = 20.0, 26.0, 14.0
 """Room left of, below and above the chart frame for the tick labels and the axis titles."""
-LABEL_HALF_HEIGHT = 3.5
+LABEL_HALF_HEIGHT = 6.5
 """Half a label's height in chart units when the chart fills its default view."""
 CURVE_COLORS = {"ideal": (70, 70, 70), "spring": (31, 119, 180)}
 AXIS_COLOR, GRID_COLOR = (90, 90, 90), (175, 175, 175)
@@ -326,7 +327,7 @@ class TorqueAngleChart:
         positions = [self._vertical(x)[0] + [0.0, 1.0] for x in x_ticks]
         positions += [self._horizontal(y)[0] - [9.0, LABEL_HALF_HEIGHT] for y in y_ticks]
         labels = [f"{x:g}" for x in x_ticks] + [f"{y:g}" for y in y_ticks]
-        positions += [[CHART_W / 2, CHART_H + 10.0], [8.0, -CHART_MARGIN_TOP]]
+        positions += [[CHART_W / 2, CHART_H + 13.0], [8.0, -CHART_MARGIN_TOP]]
         labels += ["tool angle after snug [deg]", "torque [Nm]"]
         rec.log(f"{root}/labels", rr.Points2D(positions, labels=labels, radii=0.01,
                                               colors=[AXIS_COLOR], show_labels=True),
@@ -382,13 +383,19 @@ def _geom_archetype(model: mujoco.MjModel, g: int) -> Any | None:
     return None  # height fields and SDFs are not drawn
 
 
+def _geom_in_world(model: mujoco.MjModel, data: mujoco.MjData, g: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and rotation (world frame) of a geom's bounding box (half sizes: geom_aabb[3:])."""
+    rot = data.geom_xmat[g].reshape(3, 3)
+    return data.geom_xpos[g] + rot @ model.geom_aabb[g, :3], rot
+
+
 def _axial_extent(model: mujoco.MjModel, data: mujoco.MjData, body: int,
                   direction: np.ndarray) -> tuple[float, float] | None:
     """(min, max) of a body's geoms projected on `direction` (world frame), from their AABBs."""
     lo, hi = math.inf, -math.inf
     for g in np.flatnonzero(model.geom_bodyid == body):
-        rot = data.geom_xmat[g].reshape(3, 3)
-        center = data.geom_xpos[g] + rot @ model.geom_aabb[g, :3]
+        center, rot = _geom_in_world(model, data, g)
         half = float(np.abs(rot.T @ direction) @ model.geom_aabb[g, 3:])
         along = float(center @ direction)
         lo, hi = min(lo, along - half), max(hi, along + half)
@@ -404,8 +411,7 @@ def geom_box(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
     for g in range(model.ngeom):
         if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
             continue
-        rot = data.geom_xmat[g].reshape(3, 3)
-        center = data.geom_xpos[g] + rot @ model.geom_aabb[g, :3]
+        center, rot = _geom_in_world(model, data, g)
         half = np.abs(rot) @ model.geom_aabb[g, 3:]
         lo, hi = np.minimum(lo, center - half), np.maximum(hi, center + half)
     if not np.all(np.isfinite(lo)):
@@ -443,7 +449,8 @@ def torque_colors(torque_Nm: np.ndarray, final_target_Nm: float) -> np.ndarray:
 class DrivetrainScene:
     """The drivetrain drawn from its own MJCF: every body with its geoms, turning over time, and
     the spring as fibres between the bodies of the spring tendon's first two joints, twisted by
-    TWIST_GAIN x the spring twist and coloured by |T_m| / T_final (blue 0 -> red >= 1)."""
+    TWIST_GAIN x the spring twist and coloured by |T_m| on TORQUE_COLORMAP, with a colour legend
+    beside the model, a label giving T_m and the twist, and each body's name."""
 
     FIBRES, POINTS = 8, 12
 
@@ -465,6 +472,7 @@ class DrivetrainScene:
         self.joints = joints[:2] if len(joints) >= 2 else joints * 2
         self.sign = float(np.sign(model.wrap_prm[adr]) or 1.0)
         mujoco.mj_kinematics(model, self.data)
+        self.box = geom_box(model)
         self._fibre_geometry()
 
     def _fibre_geometry(self) -> None:
@@ -525,7 +533,7 @@ class DrivetrainScene:
     def _log_legend(self, rec: rr.RecordingStream, root: str) -> None:
         """The spring's colour scale: LEGEND_STEPS boxes beside the model, from |T_m| = 0 at one
         end of the model to T_final at the other, labelled in Nm."""
-        lo, hi = geom_box(self.model)
+        lo, hi = self.box
         size = float(np.linalg.norm(hi - lo))
         side = self._side()
         start = 0.5 * (lo + hi) - 0.5 * (hi - lo) @ self.direction * self.direction
@@ -540,8 +548,11 @@ class DrivetrainScene:
                   for i, t in enumerate(torques)]
         rec.log(f"{root}/spring_legend", rr.Boxes3D(centers=centers, half_sizes=[half],
                                                     colors=torque_colors(torques, self.final),
-                                                    labels=labels, show_labels=True,
                                                     fill_mode="solid"), static=True)
+        # the labels beside the boxes (rerun centres a label below its point)
+        rec.log(f"{root}/spring_legend/labels",
+                rr.Points3D(centers + 0.2 * size * side, radii=1e-4, labels=labels,
+                            colors=[AXIS_COLOR], show_labels=True), static=True)
 
     def _side(self) -> np.ndarray:
         """Unit vector across the view, normal to the spring axis (the legend's side)."""
@@ -576,8 +587,8 @@ class DrivetrainScene:
         rec.send_columns(f"{root}/spring_twist", indexes=index,
                          columns=columns.partition([self.FIBRES] * n))
         a, b = self.ends_world
-        lo, hi = geom_box(m)
-        where = 0.5 * (a + b) - 0.3 * float(np.linalg.norm(hi - lo)) * self._side()
+        lo, hi = self.box
+        where = 0.5 * (a + b) - 0.5 * float(np.linalg.norm(hi - lo)) * self._side()
         labels = [f"T_m {self.k_s * x:.1f} Nm, twist {math.degrees(x):.2f} deg" for x in twist]
         rec.send_columns(f"{root}/spring_torque", indexes=index, columns=rr.Points3D.columns(
             positions=np.tile(where, (n, 1)), labels=labels, radii=np.full(n, 1e-4),
@@ -928,7 +939,7 @@ def comparison_blueprint(labels: Sequence[str], marks: Marks | None = None) -> r
         rrb.Horizontal(*[_verdict_view(r, label) for r, label in zip(roots, labels, strict=True)]),
         rrb.Horizontal(*columns),
         rrb.TextLogView(origin="/", contents=[f"{r}events" for r in roots], name="events"),
-        row_shares=[2, 6, 2], name="overlay")
+        row_shares=[3, 8, 2], name="overlay")
     tabs = [overlay] + [run_views(label, title=label, marks=marks) for label in labels]
     return rrb.Blueprint(rrb.Tabs(*tabs), collapse_panels=True)
 
