@@ -388,6 +388,8 @@ def test_plots_of_peaks_keep_the_extremes_and_the_band_is_readable(default_run):
                 assert end - start < ns(1.5 * (stop - snug))
         low, high = views["torque error [Nm], limit +-1 % T_final" + zoom]["y_range"]
         assert -5 * 0.5 < low < -0.5 and 0.5 < high < 5 * 0.5  # the band at +-0.5 Nm inside
+        low, high = views["electrical" + zoom]["y_range"]
+        assert -2 * 300 < low < -300 and 300 < high < 2 * 300  # the +-300 V limits in sight
 
 
 def _verdict(store: dict) -> str:
@@ -601,6 +603,12 @@ def test_comparison_puts_each_run_under_its_prefix(default_run, three_body_run, 
     views = _blueprint_views(target)
     assert {"torque error [Nm], all runs", "spring torque [Nm], all runs", "voltage [V], all runs",
             "torque error [Nm], all runs, snug -> final stop"} <= set(views)
+    # laid out from the marks read back from the runs' files: the band and the zoom of both
+    error, zoomed = (views["torque error [Nm], all runs" + z] for z in ("", ", snug -> final stop"))
+    assert error["y_range"] == zoomed["y_range"] == [-1.5, 1.5]
+    snugs = [r.bench.profile.segment("snug slowdown").end_s for r in (default_run[0],
+                                                                     three_body_run[0])]
+    assert zoomed["x_range"]["start"] == ns(min(snugs) - recording.ZOOM_MARGIN_S)
     # the verdicts side by side, one per run, named by the run
     assert {(views[label]["class"], views[label]["origin"]) for label in labels} == {
         ("TextDocument", f"/{label}/verdict") for label in labels}

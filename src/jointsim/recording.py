@@ -26,7 +26,7 @@ import math
 import re
 import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -645,14 +645,13 @@ class RunRecorder:
         rec, p = self.rec, self.path
         for s in TABLE_SERIES + CONTROL_SERIES:
             rec.log(p(s.path), rr.SeriesLines(colors=[s.color], names=[s.name]), static=True)
-        for side, sign in (("upper", "+"), ("lower", "-")):
-            band = f"R1 {sign}{R1_FRACTION * 100:g} % T_final"
-            rec.log(p(f"torque/r1_band/{side}"), rr.SeriesLines(colors=[LIMIT_COLOR],
-                                                                names=[band]),
-                    static=True)
-            rec.log(p(f"electrical/voltage_limit/{side}"),
-                    rr.SeriesLines(colors=[LIMIT_COLOR], names=[f"voltage limit ({side})"]),
-                    static=True)
+        limits = {"torque/r1_band": f"{R1_FRACTION * 100:g} % T_final",
+                  "electrical/voltage_limit": "v_max",
+                  "standstill/r2_limit": f"{R2_LIMIT_DEG:g} deg"}
+        for path, what in limits.items():
+            for side, sign in (("upper", "+"), ("lower", "-")):
+                rec.log(p(f"{path}/{side}"), rr.SeriesLines(colors=[LIMIT_COLOR],
+                                                            names=[f"{sign}{what}"]), static=True)
         rec.log(p("torque/events"), rr.SeriesPoints(colors=[(255, 215, 0)], markers=["diamond"],
                                                     marker_sizes=[8.0], names=["events"]),
                 static=True)
@@ -661,10 +660,6 @@ class RunRecorder:
                                                    names=["max error (R0, R1)"]), static=True)
         rec.log(p(HOLD_ERROR.path), rr.SeriesLines(colors=[HOLD_ERROR.color],
                                                    names=[HOLD_ERROR.name]), static=True)
-        for side in ("upper", "lower"):
-            rec.log(p(f"standstill/r2_limit/{side}"),
-                    rr.SeriesLines(colors=[LIMIT_COLOR], names=[f"R2 limit ({side})"]),
-                    static=True)
         rec.log(p(MARKS_PATH), self.marks.as_components(), static=True)
         self.chart.log_axes(rec, p("torque_angle").rstrip("/"))
         self.scene.log_static(rec, p("drivetrain").rstrip("/"))
@@ -777,6 +772,8 @@ ERROR_RANGE = 3.0
 """The error views show +-ERROR_RANGE x the R1 limit, so the band is always readable."""
 R2_RANGE = 1.5
 """The R2 view shows +-R2_RANGE x the R2 limit."""
+VOLTAGE_RANGE = 1.15
+"""The electrical views show +-VOLTAGE_RANGE x v_max: the limit lines stay in sight."""
 ZOOM_MARGIN_S = 5e-3
 """The zoomed views start this long before snug and end this long after the final stop (s)."""
 MARKS_PATH = "marks"
@@ -784,23 +781,25 @@ MARKS_PATH = "marks"
 
 @dataclass(frozen=True)
 class Marks:
-    """What the layout needs from the run: snug (s), the end of the final stop (s) and the R1
-    limit (Nm). Also logged (static, `marks`), so a comparison can lay out runs it only reads."""
+    """What the layout needs from the run: snug (s), the end of the final stop (s), the R1
+    limit (Nm) and the voltage limit (V). Also logged (static, `marks`), so that a comparison
+    can lay out runs it only reads."""
 
     snug_s: float
     final_stop_s: float
     r1_limit_Nm: float
+    voltage_limit_V: float
 
     @classmethod
     def of(cls, bench: Bench, final_target_Nm: float) -> Marks:
         profile = bench.profile
         stop = next((s.end_s for s in profile.segments if s.name == "final stop"),
                     profile.duration_s)
-        return cls(profile.segment("snug slowdown").end_s, stop, R1_FRACTION * final_target_Nm)
+        return cls(profile.segment("snug slowdown").end_s, stop, R1_FRACTION * final_target_Nm,
+                   bench.drivetrain.parameters().voltage_limit_V)
 
     def as_components(self) -> rr.AnyValues:
-        return rr.AnyValues(snug_s=self.snug_s, final_stop_s=self.final_stop_s,
-                            r1_limit_Nm=self.r1_limit_Nm)
+        return rr.AnyValues(**{f.name: getattr(self, f.name) for f in fields(self)})
 
     @classmethod
     def read(cls, chunks: Sequence[Any]) -> Marks | None:
@@ -809,7 +808,7 @@ class Marks:
             if chunk.is_static and str(chunk.entity_path).strip("/") == MARKS_PATH:
                 batch = chunk.to_record_batch()
                 values = {}
-                for name in ("snug_s", "final_stop_s", "r1_limit_Nm"):
+                for name in (f.name for f in fields(cls)):
                     column = next(c for c in batch.schema.names if c.split(":")[-1] == name)
                     values[name] = float(batch.column(column).to_pylist()[0][0])
                 return cls(**values)
@@ -822,7 +821,7 @@ class Marks:
         if not known:
             return None
         return Marks(min(m.snug_s for m in known), max(m.final_stop_s for m in known),
-                     min(m.r1_limit_Nm for m in known))
+                     min(m.r1_limit_Nm for m in known), max(m.voltage_limit_V for m in known))
 
     def zoom(self) -> tuple[float, float]:
         return self.snug_s - ZOOM_MARGIN_S, self.final_stop_s + ZOOM_MARGIN_S
@@ -846,9 +845,16 @@ def _time_series(origin: str, contents: Sequence[str], name: str,
         axis_x=axis_x)
 
 
+def _symmetric(limit: float | None, factor: float) -> tuple[float, float] | None:
+    return None if limit is None else (-factor * limit, factor * limit)
+
+
 def _error_range(marks: Marks | None) -> tuple[float, float] | None:
-    return None if marks is None else (-ERROR_RANGE * marks.r1_limit_Nm,
-                                       ERROR_RANGE * marks.r1_limit_Nm)
+    return _symmetric(marks.r1_limit_Nm if marks else None, ERROR_RANGE)
+
+
+def _voltage_range(marks: Marks | None) -> tuple[float, float] | None:
+    return _symmetric(marks.voltage_limit_V if marks else None, VOLTAGE_RANGE)
 
 
 def _signal_views(r: str, marks: Marks | None, zoomed: bool) -> list[rrb.TimeSeriesView]:
@@ -862,7 +868,8 @@ def _signal_views(r: str, marks: Marks | None, zoomed: bool) -> list[rrb.TimeSer
         _time_series(f"{r}torque", ["$origin/error", "$origin/r1_band/**", "$origin/peaks"],
                      f"torque error [Nm], limit +-1 % T_final{where}", _error_range(marks),
                      x_range),
-        _time_series(f"{r}electrical", ["$origin/**"], f"electrical{where}", x_range=x_range),
+        _time_series(f"{r}electrical", ["$origin/**"], f"electrical{where}",
+                     _voltage_range(marks), x_range),
     ]
 
 
@@ -872,9 +879,9 @@ def _verdict_view(r: str, name: str = "verdict") -> rrb.TextDocumentView:
 
 def run_views(prefix: str = "", title: str = "", eye: rrb.EyeControls3D | None = None,
               marks: Marks | None = None) -> rrb.Container:
-    """The default layout of one run: the verdict on top; below, the whole run (torque, error,
-    electrical, then R2 / angles / speeds tabs), the same zoomed on snug -> final stop (with
-    `marks`), and the 3D drivetrain, the torque-over-angle chart and events / sensors /
+    """The default layout of one run: the verdict and the event log on top; below, the whole run
+    (torque, error, electrical, then R2 / angles / speeds tabs), the same zoomed on snug ->
+    final stop (with `marks`), and the 3D drivetrain, the torque-over-angle chart and sensors /
     controller tabs."""
     r = _entity_prefix(prefix)
     r2_range = (-R2_RANGE * R2_LIMIT_DEG, R2_RANGE * R2_LIMIT_DEG)
@@ -896,15 +903,15 @@ def run_views(prefix: str = "", title: str = "", eye: rrb.EyeControls3D | None =
         rrb.Spatial3DView(origin=f"{r}drivetrain", eye_controls=eye,
                           name=f"drivetrain (spring twist x{TWIST_GAIN:g})"),
         chart,
-        rrb.Tabs(rrb.TextLogView(origin=f"{r}events", name="events"),
-                 _time_series(f"{r}sensors", ["$origin/**"], "sensors"),
+        rrb.Tabs(_time_series(f"{r}sensors", ["$origin/**"], "sensors"),
                  _time_series(f"{r}controller", ["$origin/**"], "controller / observer")),
         row_shares=[3, 3, 2])
     columns: list[rrb.Container] = [whole]
     if marks is not None:
         columns.append(rrb.Vertical(*_signal_views(r, marks, zoomed=True), row_shares=[3, 4, 3]))
-    body = rrb.Horizontal(*columns, side)
-    return rrb.Vertical(_verdict_view(r), body, row_shares=[1, 4], name=title or None)
+    top = rrb.Horizontal(_verdict_view(r), rrb.TextLogView(origin=f"{r}events", name="events"))
+    return rrb.Vertical(top, rrb.Horizontal(*columns, side), row_shares=[1.15, 4],
+                        name=title or None)
 
 
 def run_blueprint(model: mujoco.MjModel | None = None, marks: Marks | None = None
@@ -930,8 +937,9 @@ def comparison_blueprint(labels: Sequence[str], marks: Marks | None = None) -> r
                          f"torque error [Nm], all runs{where}", _error_range(marks), x_range),
             _time_series("/", [f"{r}torque/spring" for r in roots] + [f"{roots[0]}torque/ideal"],
                          f"spring torque [Nm], all runs{where}", x_range=x_range),
-            _time_series("/", [f"{r}electrical/voltage" for r in roots],
-                         f"voltage [V], all runs{where}", x_range=x_range),
+            _time_series("/", [f"{r}electrical/voltage" for r in roots]
+                         + [f"{roots[0]}electrical/voltage_limit/**"],
+                         f"voltage [V], all runs{where}", _voltage_range(marks), x_range),
             row_shares=[4, 3, 3])
 
     columns = [overlays(False)] + ([overlays(True)] if marks is not None else [])
