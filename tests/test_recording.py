@@ -425,6 +425,24 @@ def test_verdict_panel_says_what_metrics_json_says(default_run):
         assert found and float(found.group(1)) == pytest.approx(metrics[key], rel=1e-3), label
 
 
+def test_verdict_of_a_diverged_run():
+    """A run that diverged before snug: no figure to give for R1 and R2, every verdict NOK."""
+    nan = float("nan")
+    metrics = {"status": "diverged", "message": "torque error beyond 100 Nm",
+               "max_torque_error_before_snug_Nm": 120.0, "max_torque_error_after_snug_Nm": nan,
+               "max_torque_error_pct": nan, "standstill_max_angle_error_deg": nan,
+               "rms_torque_error_after_snug_Nm": nan, "peak_tool_torque_Nm": 125.0,
+               "peak_voltage_V": 300.0, "voltage_saturation_fraction": 0.8,
+               "peak_current_A": 90.0, "R0_pass": False, "R1_pass": False, "R2_pass": False}
+    text = recording.verdict_text(metrics, 50.0)
+    assert text.startswith("**NOK**, run diverged (torque error beyond 100 Nm)")
+    assert _verdict_row(text, "R0") == (False, 120.0)
+    for requirement in ("R1", "R2"):
+        row = next(x for x in text.splitlines() if x.startswith(f"| {requirement} "))
+        assert "FAIL" in row and "n/a" in row
+    assert "saturated 80.0 %" in text
+
+
 def test_peak_markers_are_the_metrics_peaks(default_run):
     """The error plots mark the largest |T_m - T_ideal| before and after snug, found on the
     physics steps: the same numbers as metrics.json's R0 and R1 figures."""

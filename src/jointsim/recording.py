@@ -85,11 +85,12 @@ class Series:
     column: str
     name: str
     color: tuple[int, int, int]
+    width_px: float | None = None
 
 
 TABLE_SERIES = (
     Series("torque/spring", "spring_torque_Nm", "T_m (spring)", (31, 119, 180)),
-    Series("torque/ideal", "ideal_torque_Nm", "T_ideal", (70, 70, 70)),
+    Series("torque/ideal", "ideal_torque_Nm", "T_ideal", (150, 150, 150), width_px=4.0),
     Series("torque/error", "torque_error_Nm", "T_m - T_ideal", (214, 39, 40)),
     Series("angle/tool", "tool_angle_rad", "tool", (44, 160, 44)),
     Series("angle/motor", "motor_angle_rad", "motor", (31, 119, 180)),
@@ -100,7 +101,8 @@ TABLE_SERIES = (
     Series("electrical/voltage", "voltage_V", "voltage [V]", (188, 189, 34)),
 )
 """The trace.csv columns (control instants), from `Trace.control_table()`. Legends stay short
-(the unit is in the view's title) so that they cover little of the plot."""
+(the unit is in the view's title) so that they cover little of the plot. T_ideal is a wide
+neutral grey line under T_m: where the bench misses the joint, T_m leaves the grey."""
 
 CONTROL_SERIES = (
     Series("electrical/voltage_command", "voltage_command_V", "command [V]", (140, 86, 75)),
@@ -278,7 +280,8 @@ CHART_MARGIN_LEFT, CHART_MARGIN_BOTTOM, CHART_MARGIN_TOP = 20.0, 26.0, 14.0
 """Room left of, below and above the chart frame for the tick labels and the axis titles."""
 LABEL_HALF_HEIGHT = 6.5
 """Half a label's height in chart units when the chart fills its default view."""
-CURVE_COLORS = {"ideal": (70, 70, 70), "spring": (31, 119, 180)}
+CURVE_STYLE = {"ideal": ((150, 150, 150), 1.2, 1.0), "spring": ((31, 119, 180), 0.4, 2.0)}
+"""Colour, radius (chart units) and draw order of the curves: T_m thin on a wide grey T_ideal."""
 AXIS_COLOR, GRID_COLOR = (90, 90, 90), (175, 175, 175)
 """Mid greys: readable on the viewer's light and dark themes."""
 
@@ -332,6 +335,12 @@ class TorqueAngleChart:
         rec.log(f"{root}/labels", rr.Points2D(positions, labels=labels, radii=0.01,
                                               colors=[AXIS_COLOR], show_labels=True),
                 static=True)
+        # the legend, in the top left corner (the curves start low on the left)
+        names = {"ideal": "T_ideal (wide grey)", "spring": "T_m"}
+        rec.log(f"{root}/legend", rr.Points2D(
+            [[45.0, 3.0 + 10.0 * i] for i in range(len(names))], labels=list(names.values()),
+            colors=[CURVE_STYLE[key][0] for key in names], radii=0.01, show_labels=True),
+            static=True)
 
     def _vertical(self, x_deg: float) -> np.ndarray:
         u = (x_deg - self.x0) / (self.x1 - self.x0) * CHART_W
@@ -644,7 +653,9 @@ class RunRecorder:
     def _log_static(self) -> None:
         rec, p = self.rec, self.path
         for s in TABLE_SERIES + CONTROL_SERIES:
-            rec.log(p(s.path), rr.SeriesLines(colors=[s.color], names=[s.name]), static=True)
+            widths = None if s.width_px is None else [s.width_px]
+            rec.log(p(s.path), rr.SeriesLines(colors=[s.color], names=[s.name], widths=widths),
+                    static=True)
         limits = {"torque/r1_band": f"{R1_FRACTION * 100:g} % T_final",
                   "electrical/voltage_limit": "v_max",
                   "standstill/r2_limit": f"{R2_LIMIT_DEG:g} deg"}
@@ -721,9 +732,10 @@ class RunRecorder:
         starts = np.arange(0, max(len(points) - 1, 1), self.frame_stride)
         strips = [points[i:i + self.frame_stride + 1] for i in starts]
         # Colour and width go with every strip: a static value would hide the temporal strips.
-        columns = rr.LineStrips2D.columns(strips=strips,
-                                          colors=[CURVE_COLORS[name]] * len(strips),
-                                          radii=[0.4] * len(strips))
+        color, radius, order = CURVE_STYLE[name]
+        n = len(strips)
+        columns = rr.LineStrips2D.columns(strips=strips, colors=[color] * n, radii=[radius] * n,
+                                          draw_order=[order] * n)
         self.rec.send_columns(self.path(f"torque_angle/{name}"),
                               indexes=[_time_column(t[starts])],
                               columns=columns.partition([1] * len(strips)))
