@@ -635,6 +635,9 @@ def test_comparison_puts_each_run_under_its_prefix(default_run, three_body_run, 
     ideal = static_color(store, f"/{labels[0]}/torque/ideal")
     assert len(set(colors.values())) == len(labels) and ideal not in colors.values()
     assert len(set(ideal[:3])) == 1  # grey: r = g = b
+    # runs drawn earlier (entity-path order) have wider lines, so they show around later ones
+    widths = [static_width(store, f"/{label}/torque/error") for label in sorted(labels)]
+    assert widths == sorted(widths, reverse=True) and len(set(widths)) == len(labels)
     for label in labels:
         same_run = [static_color(store, f"/{label}/{p}") for p in ("torque/spring",
                                                                     "electrical/voltage")]
@@ -648,6 +651,11 @@ def hue_distance(a: tuple[int, ...], b: tuple[int, ...]) -> float:
     """Angle between two colours' hues, in turns (0 .. 0.5)."""
     ha, hb = (colorsys.rgb_to_hsv(*(np.array(c[:3]) / 255.0))[0] for c in (a, b))
     return min(abs(ha - hb), 1 - abs(ha - hb))
+
+
+def static_width(store: dict, path: str) -> float:
+    batches = [b for b in store[f"static:{path}"] if "SeriesLines:widths" in b.schema.names]
+    return batches[-1].column("SeriesLines:widths").to_pylist()[0][0]
 
 
 def static_color(store: dict, path: str) -> tuple[int, ...]:

@@ -1017,7 +1017,10 @@ RUN_FAMILIES = (
     ((152, 0, 67), (221, 28, 119), (223, 101, 176)),     # magentas
 )
 """One colour family per run in a comparison: (error, T_m, voltage) in dark, mid, light shades.
-T_ideal and the limits stay neutral grey; no family is red, which is kept for nothing else."""
+T_ideal and the limits stay neutral grey; no family is red (a single run's error colour)."""
+OVERLAY_WIDTH_PX = 1.5
+"""Line width of the run drawn last in a comparison's overlays; each run drawn before it gets
+this much more."""
 
 
 def compare_runs(paths: Sequence[Path], out: Path) -> list[str]:
@@ -1038,16 +1041,22 @@ def compare_runs(paths: Sequence[Path], out: Path) -> list[str]:
     rec = new_stream("comparison: " + ", ".join(labels))
     out.parent.mkdir(parents=True, exist_ok=True)
     rec.save(out, default_blueprint=comparison_blueprint(labels, marks))
+    # The viewer draws the runs in entity-path order, the later ones on top: the earlier a run
+    # is drawn, the wider its lines, so that it stays visible around the others.
+    draw_rank = {label: rank for rank, label in enumerate(sorted(labels))}
     for i, (chunks, label) in enumerate(zip(recordings, labels, strict=True)):
         rec.send_chunks(c.with_entity_path(f"/{label}{c.entity_path}") for c in chunks)
         family = RUN_FAMILIES[i % len(RUN_FAMILIES)]
+        width = OVERLAY_WIDTH_PX * (1 + len(labels) - 1 - draw_rank[label])
         for series, what, color in (("torque/error", "error", family[0]),
                                     ("torque/spring", "T_m", family[1]),
-                                    ("electrical/voltage", "voltage", family[2]),
-                                    ("torque/peaks", "max error", family[0])):
-            style = (rr.SeriesPoints if series == "torque/peaks" else rr.SeriesLines)
-            rec.log(f"/{label}/{series}", style(colors=[color], names=[f"{label}: {what}"]),
+                                    ("electrical/voltage", "voltage", family[2])):
+            rec.log(f"/{label}/{series}", rr.SeriesLines(colors=[color], widths=[width],
+                                                         names=[f"{label}: {what}"]),
                     static=True)
+        rec.log(f"/{label}/torque/peaks", rr.SeriesPoints(colors=[family[0]],
+                                                          names=[f"{label}: max error"]),
+                static=True)
     rec.flush()
     rec.disconnect()
     return labels
