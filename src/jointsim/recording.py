@@ -635,7 +635,6 @@ class RunRecorder:
         self.root = _entity_prefix(prefix)
         plant = bench.drivetrain.parameters()
         self.v_max, self.k_s = plant.voltage_limit_V, plant.spring_stiffness_Nm_per_rad
-        self.snug_s = bench.profile.segment("snug slowdown").end_s
         self.marks = Marks.of(bench, final_target_Nm)
         self.period_s = bench.run.substeps() * bench.run.timestep_s
         self.frame_stride = max(1, round(FRAME_PERIOD_S / self.period_s))
@@ -710,8 +709,9 @@ class RunRecorder:
                           np.full(2, sign * self.v_max))
             _send_scalars(self.rec, self.path(f"standstill/r2_limit/{side}"), ends,
                           np.full(2, sign * R2_LIMIT_DEG))
-        if t[-1] >= self.snug_s:
-            band = np.array([max(t[0], self.snug_s), t[-1]])
+        snug = self.marks.snug_s
+        if t[-1] >= snug:
+            band = np.array([max(t[0], snug), t[-1]])
             for side, sign in (("upper", 1.0), ("lower", -1.0)):
                 _send_scalars(self.rec, self.path(f"torque/r1_band/{side}"), band,
                               np.full(2, sign * R1_FRACTION * self.final))
