@@ -7,7 +7,9 @@ saturation and R1 events.
 
 from __future__ import annotations
 
+import colorsys
 import math
+import re
 import socket
 import subprocess
 from collections import defaultdict
@@ -313,24 +315,156 @@ def test_intervals_merge_only_short_gaps():
 
 # --------------------------------------------------------------------------- blueprint
 
-def test_blueprint_stored_with_the_layout(default_run):
-    _, out, _, _ = default_run
-    blueprint = read_store(out / recording.RRD_NAME, blueprint=True)
-    views = {}
-    for batches in blueprint.values():
+def _blueprint_views(rrd: Path) -> dict[str, dict]:
+    """Views of the stored blueprint by display name: class, origin and their properties
+    (aggregation default, y range, time range), read from the blueprint store."""
+    by_id: dict[str, dict] = defaultdict(dict)
+    for path, batches in read_store(rrd, blueprint=True).items():
+        parts = path.removeprefix("static:").strip("/").split("/")
+        if parts[0] != "view":
+            continue
+        view = by_id[parts[1]]
         for b in batches:
-            if "ViewBlueprint:display_name" in b.schema.names:
-                views[b.column("ViewBlueprint:display_name").to_pylist()[0][0]] = (
-                    b.column("ViewBlueprint:class_identifier").to_pylist()[0][0],
-                    b.column("ViewBlueprint:space_origin").to_pylist()[0][0])
-    assert views["torque"] == ("TimeSeries", "/torque")
-    assert views["torque error"] == ("TimeSeries", "/torque")
-    for name, origin in (("angles", "/angle"), ("speeds", "/speed"),
-                         ("electrical", "/electrical")):
-        assert views[name] == ("TimeSeries", origin)
-    assert views["torque over tool angle"] == ("2D", "/torque_angle")
-    assert views["events"] == ("TextLog", "/events")
-    assert [v for k, v in views.items() if k.startswith("drivetrain")] == [("3D", "/drivetrain")]
+            names = b.schema.names
+            for key, component in (("name", "ViewBlueprint:display_name"),
+                                   ("class", "ViewBlueprint:class_identifier"),
+                                   ("origin", "ViewBlueprint:space_origin"),
+                                   ("aggregation", "SeriesLines:aggregation_policy"),
+                                   ("y_range", "ScalarAxis:range"),
+                                   ("x_range", "TimeAxis:view_range")):
+                if component in names:
+                    view[key] = b.column(component).to_pylist()[0][0]
+    return {v["name"]: v for v in by_id.values() if "name" in v}
+
+
+def _panel_states(rrd: Path) -> dict[str, int]:
+    states = {}
+    for path, batches in read_store(rrd, blueprint=True).items():
+        for b in batches:
+            for component in ("PanelBlueprint:state", "TimePanelBlueprint:state"):
+                if component in b.schema.names:
+                    states[path.removeprefix("static:").strip("/")] = b.column(
+                        component).to_pylist()[0][0]
+    return states
+
+
+def test_blueprint_stored_with_the_layout(default_run):
+    result, out, _, _ = default_run
+    views = _blueprint_views(out / recording.RRD_NAME)
+    origin = {name: (v["class"], v["origin"]) for name, v in views.items()}
+    assert origin["verdict"] == ("TextDocument", "/verdict")
+    assert origin["torque [Nm]"] == ("TimeSeries", "/torque")
+    assert origin["torque error [Nm], limit +-1 % T_final"] == ("TimeSeries", "/torque")
+    for name, where in (("angles [rad]", "/angle"), ("speeds [rad/s]", "/speed"),
+                        ("electrical", "/electrical"),
+                        ("R2: motor - screw position [deg]", "/standstill")):
+        assert origin[name] == ("TimeSeries", where)
+    assert origin["torque over tool angle"] == ("2D", "/torque_angle")
+    assert origin["events"] == ("TextLog", "/events")
+    assert [v for k, v in origin.items() if k.startswith("drivetrain")] == [("3D", "/drivetrain")]
+    # rerun's blueprint and selection panels and its time panel start collapsed
+    collapsed = rr.blueprint.components.PanelState.Collapsed.value
+    states = _panel_states(out / recording.RRD_NAME)
+    assert {states[p] for p in ("blueprint_panel", "selection_panel", "time_panel")} == {collapsed}
+
+
+def test_plots_of_peaks_keep_the_extremes_and_the_band_is_readable(default_run):
+    """Error, torque and voltage views draw min and max of the samples on a pixel (not their
+    average); the error views have a fixed range around the +-1 % band; the zoomed views span
+    snug -> final stop."""
+    result, out, _, _ = default_run
+    views = _blueprint_views(out / recording.RRD_NAME)
+    extremes = {rr.components.AggregationPolicy.MinMax.value,
+                rr.components.AggregationPolicy.Off.value}
+    profile = result.bench.profile
+    snug, stop = (profile.segment(n).end_s for n in ("snug slowdown", "final stop"))
+    for zoom in ("", ", snug -> final stop"):
+        for name in ("torque [Nm]", "torque error [Nm], limit +-1 % T_final", "electrical"):
+            view = views[name + zoom]
+            assert view["aggregation"] in extremes, name + zoom
+            if zoom:  # covers snug -> final stop, not much more
+                start, end = view["x_range"]["start"], view["x_range"]["end"]
+                assert start <= ns(snug) < ns(stop) <= end
+                assert end - start < ns(1.5 * (stop - snug))
+        low, high = views["torque error [Nm], limit +-1 % T_final" + zoom]["y_range"]
+        assert -5 * 0.5 < low < -0.5 and 0.5 < high < 5 * 0.5  # the band at +-0.5 Nm inside
+        low, high = views["electrical" + zoom]["y_range"]
+        assert -2 * 300 < low < -300 and 300 < high < 2 * 300  # the +-300 V limits in sight
+
+
+def _verdict(store: dict) -> str:
+    batch = store["static:/verdict"][0]
+    return batch.column("TextDocument:text").to_pylist()[0][0]
+
+
+def _verdict_row(text: str, requirement: str) -> tuple[bool, float]:
+    """(passes, max error) of one requirement row of the verdict table."""
+    row = next(line for line in text.splitlines() if line.startswith(f"| {requirement} "))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    return "FAIL" not in cells[1], float(cells[2].split()[0])
+
+
+def test_verdict_panel_says_what_metrics_json_says(default_run):
+    import json
+
+    result, out, _, store = default_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    text = _verdict(store)
+    for requirement, key in (("R0", "max_torque_error_before_snug_Nm"),
+                             ("R1", "max_torque_error_after_snug_Nm"),
+                             ("R2", "standstill_max_angle_error_deg")):
+        passes, value = _verdict_row(text, requirement)
+        assert passes is metrics[f"{requirement}_pass"], requirement
+        assert value == pytest.approx(metrics[key], abs=5e-4), requirement
+    assert not metrics["R1_pass"] and text.startswith("**NOK**")  # the PID run fails R1
+    for label, key, unit in (("peak voltage", "peak_voltage_V", "V"),
+                             ("peak current", "peak_current_A", "A"),
+                             ("peak tool torque", "peak_tool_torque_Nm", "Nm"),
+                             ("rms error after snug", "rms_torque_error_after_snug_Nm", "Nm")):
+        found = re.search(rf"{label} ([-0-9.]+) {unit}", text)
+        assert found and float(found.group(1)) == pytest.approx(metrics[key], rel=1e-3), label
+
+
+def test_verdict_of_a_diverged_run():
+    """A run that diverged before snug: no figure to give for R1 and R2, every verdict NOK."""
+    nan = float("nan")
+    metrics = {"status": "diverged", "message": "torque error beyond 100 Nm",
+               "max_torque_error_before_snug_Nm": 120.0, "max_torque_error_after_snug_Nm": nan,
+               "max_torque_error_pct": nan, "standstill_max_angle_error_deg": nan,
+               "rms_torque_error_after_snug_Nm": nan, "peak_tool_torque_Nm": 125.0,
+               "peak_voltage_V": 300.0, "voltage_saturation_fraction": 0.8,
+               "peak_current_A": 90.0, "R0_pass": False, "R1_pass": False, "R2_pass": False}
+    text = recording.verdict_text(metrics, 50.0)
+    assert text.startswith("**NOK**, run diverged (torque error beyond 100 Nm)")
+    assert _verdict_row(text, "R0") == (False, 120.0)
+    for requirement in ("R1", "R2"):
+        row = next(x for x in text.splitlines() if x.startswith(f"| {requirement} "))
+        assert "FAIL" in row and "n/a" in row
+    assert "saturated 80.0 %" in text
+
+
+def test_peak_markers_are_the_metrics_peaks(default_run):
+    """The error plots mark the largest |T_m - T_ideal| before and after snug, found on the
+    physics steps: the same numbers as metrics.json's R0 and R1 figures."""
+    result, _, _, store = default_run
+    t, peaks = scalars(store, "/torque/peaks")
+    snug = result.bench.profile.segment("snug slowdown").end_s
+    assert len(peaks) == 2 and t[0] < ns(snug) <= t[1]
+    np.testing.assert_allclose(np.abs(peaks), [result.metrics["max_torque_error_before_snug_Nm"],
+                                               result.metrics["max_torque_error_after_snug_Nm"]],
+                               rtol=1e-12)
+
+
+def test_r2_view_in_degrees(default_run):
+    """The R2 series: motor angle - (tool angle + T_ideal / k_s), in degrees, from trace.csv."""
+    result, _, csv, store = default_run
+    t, hold = scalars(store, "/standstill/hold_error_deg")
+    np.testing.assert_array_equal(t, ns(csv["time_s"]))
+    expected = np.degrees(csv["motor_angle_rad"] - csv["tool_angle_rad"]
+                          - csv["ideal_torque_Nm"] / 750.0)
+    np.testing.assert_allclose(hold, expected, rtol=0, atol=1e-9)
+    _, upper = scalars(store, "/standstill/r2_limit/upper")
+    assert np.all(upper == 2.0)
 
 
 # --------------------------------------------------------------------------- 3D drivetrain
@@ -396,6 +530,65 @@ def test_spring_fibres_show_the_magnified_twist(default_run):
     assert np.ptp(turn) > 0.5  # visible: tens of degrees over the run
 
 
+def _static_labels(store: dict, path: str, archetype: str = "Points3D") -> list[str]:
+    batches = [b for b in store[f"static:{path}"] if f"{archetype}:labels" in b.schema.names]
+    return batches[-1].column(f"{archetype}:labels").to_pylist()[0]
+
+
+def test_3d_bodies_labelled_and_spring_torque_shown(three_body_run):
+    """Every body carries its name; the spring's label at each frame gives T_m of trace.csv."""
+    _, _, csv, store, _ = three_body_run
+    for body in ("rotor_body", "flange_body", "tool_body", "bit_body"):
+        assert _static_labels(store, f"/drivetrain/bodies/{body}/name") == [body]
+    t, labels = column(store["/drivetrain/spring_torque"], "Points3D:labels")
+    rows = np.searchsorted(ns(csv["time_s"]), t)
+    shown = np.array([float(re.match(r"T_m (\S+) Nm", x[0]).group(1)) for x in labels])
+    np.testing.assert_allclose(shown, csv["spring_torque_Nm"][rows], atol=0.051)
+
+
+def test_spring_colour_scale_and_its_legend(default_run):
+    """Blue at 0, red at T_final (and beyond); the legend labels 0 .. T_final in Nm and its boxes
+    have the colours the fibres take at those torques."""
+    result, _, csv, store = default_run
+    assert _static_labels(store, "/drivetrain/spring_legend/labels") == [
+        "0 Nm", "12.5 Nm", "25 Nm", "37.5 Nm", "50 Nm = T_final"]
+    batches = [b for b in store["static:/drivetrain/spring_legend"]
+               if "Boxes3D:colors" in b.schema.names]
+    legend = [int(c) for c in batches[-1].column("Boxes3D:colors").to_pylist()[0]]
+    blue, red = 0x2166ACFF, 0xD7191CFF  # (33, 102, 172) and (215, 25, 28), opaque
+    assert legend[0] == blue and legend[-1] == red and len(set(legend)) == 5
+    t, colors = column(store["/drivetrain/spring_twist"], "LineStrips3D:colors")
+    torque = csv["spring_torque_Nm"][np.searchsorted(ns(csv["time_s"]), t)]
+    first = np.array([int(c[0]) for c in colors])
+    assert np.all(first[torque >= 50.0] == red) and (torque >= 50.0).any()
+    # rundown (T_m near the 5 Nm prevailing torque): a tenth of the way up the scale, i.e. 30 %
+    # of the way from blue (33, 102, 172) to green (77, 175, 74), the first third of the scale
+    low = np.abs(torque - 5.0) < 0.2
+    rgb = np.array([[c >> 24 & 0xFF, c >> 16 & 0xFF, c >> 8 & 0xFF] for c in first[low]])
+    fraction = 3 * np.abs(torque[low]) / 50.0
+    expected = np.array([33, 102, 172]) + fraction[:, None] * np.array([44, 73, -98])
+    assert low.sum() > 50
+    np.testing.assert_allclose(rgb, expected, atol=1.0)
+
+
+def test_camera_fits_the_model():
+    """From the blueprint's eye, every corner of the model's box lies within 35 deg of the view
+    axis (inside a usual field of view), and the model is not a speck (> 8 deg)."""
+    from jointsim.drivetrain import load_drivetrain
+
+    model = load_drivetrain(Path(__file__).resolve().parents[1] / "models" / "test_joint.xml").model
+    eye = recording.camera(model)
+    position = np.array(eye.position.as_arrow_array().to_pylist()[0])
+    target = np.array(eye.look_target.as_arrow_array().to_pylist()[0])
+    lo, hi = recording.geom_box(model)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    axis = (target - position) / np.linalg.norm(target - position)
+    rays = (corners - position) / np.linalg.norm(corners - position, axis=1)[:, None]
+    angles = np.degrees(np.arccos(np.clip(rays @ axis, -1, 1)))
+    assert angles.max() < 35.0 and angles.max() > 8.0
+
+
 def test_torque_angle_curve_maps_the_csv_points(default_run):
     """The chart strips hold the (tool angle, T_ideal) points of trace.csv after the chart's
     left edge, mapped linearly: recover the linear map and check it on every point."""
@@ -425,11 +618,51 @@ def test_comparison_puts_each_run_under_its_prefix(default_run, three_body_run, 
         np.testing.assert_array_equal(t, ns(csv["time_s"]))
         np.testing.assert_array_equal(error, csv["torque_error_Nm"])
         assert f"/{label}/drivetrain/spring_twist" in store and f"/{label}/events" in store
-    blueprint = read_store(target, blueprint=True)
-    names = {b.column("ViewBlueprint:display_name").to_pylist()[0][0]
-             for batches in blueprint.values() for b in batches
-             if "ViewBlueprint:display_name" in b.schema.names}
-    assert {"torque error, all runs", "spring torque, all runs"} <= names
+    views = _blueprint_views(target)
+    assert {"torque error [Nm], all runs", "spring torque [Nm], all runs", "voltage [V], all runs",
+            "torque error [Nm], all runs, snug -> final stop"} <= set(views)
+    # laid out from the marks read back from the runs' files: the band and the zoom of both
+    error, zoomed = (views["torque error [Nm], all runs" + z] for z in ("", ", snug -> final stop"))
+    assert error["y_range"] == zoomed["y_range"] == [-1.5, 1.5]
+    snugs = [r.bench.profile.segment("snug slowdown").end_s for r in (default_run[0],
+                                                                     three_body_run[0])]
+    assert zoomed["x_range"]["start"] == ns(min(snugs) - recording.ZOOM_MARGIN_S)
+    # the verdicts side by side, one per run, named by the run
+    assert {(views[label]["class"], views[label]["origin"]) for label in labels} == {
+        ("TextDocument", f"/{label}/verdict") for label in labels}
+    # each run its own colours, none of them the neutral grey of T_ideal
+    colors = {label: static_color(store, f"/{label}/torque/error") for label in labels}
+    ideal = static_color(store, f"/{labels[0]}/torque/ideal")
+    assert len(set(colors.values())) == len(labels) and ideal not in colors.values()
+    assert len(set(ideal[:3])) == 1  # grey: r = g = b
+    # runs drawn earlier (entity-path order) have wider lines, so they show around later ones
+    widths = [static_width(store, f"/{label}/torque/error") for label in sorted(labels)]
+    assert widths == sorted(widths, reverse=True) and len(set(widths)) == len(labels)
+    for label in labels:
+        same_run = [static_color(store, f"/{label}/{p}") for p in ("torque/spring",
+                                                                    "electrical/voltage")]
+        others = [c for other, c in colors.items() if other != label]
+        for color in same_run:  # a run's own shades: nearer its error's hue than other runs'
+            own = hue_distance(color, colors[label])
+            assert all(own < hue_distance(color, c) for c in others), label
+
+
+def hue_distance(a: tuple[int, ...], b: tuple[int, ...]) -> float:
+    """Angle between two colours' hues, in turns (0 .. 0.5)."""
+    ha, hb = (colorsys.rgb_to_hsv(*(np.array(c[:3]) / 255.0))[0] for c in (a, b))
+    return min(abs(ha - hb), 1 - abs(ha - hb))
+
+
+def static_width(store: dict, path: str) -> float:
+    batches = [b for b in store[f"static:{path}"] if "SeriesLines:widths" in b.schema.names]
+    return batches[-1].column("SeriesLines:widths").to_pylist()[0][0]
+
+
+def static_color(store: dict, path: str) -> tuple[int, ...]:
+    """The last static SeriesLines colour of an entity (RGBA)."""
+    batches = [b for b in store[f"static:{path}"] if "SeriesLines:colors" in b.schema.names]
+    packed = batches[-1].column("SeriesLines:colors").to_pylist()[0][0]
+    return tuple(int(packed) >> shift & 0xFF for shift in (24, 16, 8, 0))
 
 
 def test_compare_without_recording_is_a_clear_error(tmp_path, capsys):
