@@ -26,7 +26,6 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from urllib.parse import quote
 
 import numpy as np
 
@@ -68,12 +67,6 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def viewer_url(web_port: int, grpc_port: int) -> str:
-    """The web viewer page that opens the recording the server on `grpc_port` holds."""
-    source = quote(f"rerun+http://{LOOPBACK}:{grpc_port}/proxy", safe="")
-    return f"http://{LOOPBACK}:{web_port}/?url={source}"
-
-
 @contextlib.contextmanager
 def served(rrd: Path) -> Iterator[str]:
     """Serve `rrd` with rerun's web viewer on the loopback address; yields the page URL and
@@ -85,7 +78,7 @@ def served(rrd: Path) -> Iterator[str]:
     try:
         viewer._wait_for_port(web_port, server, timeout_s=30.0)
         viewer._wait_for_port(grpc_port, server, timeout_s=30.0)
-        yield viewer_url(web_port, grpc_port)
+        yield viewer.web_address(web_port, grpc_port)
     finally:
         server.terminate()
         try:

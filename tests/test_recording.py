@@ -704,6 +704,9 @@ def test_live_stream_reaches_a_viewer_on_loopback(tmp_path):
     csv = read_csv(out / "trace.csv")
     for rrd in (received, out / recording.RRD_NAME):  # the viewer and the file got the same
         _assert_series_equal_csv(read_store(rrd), csv)
+    # the live layout is the whole run layout: the zoomed views exist and span snug on
+    zoomed = _blueprint_views(out / recording.RRD_NAME)["electrical, snug -> final stop"]
+    assert zoomed["x_range"] is not None
 
 
 def test_viewer_commands_bind_to_loopback_only():

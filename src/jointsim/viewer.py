@@ -218,12 +218,13 @@ class LiveSession:
 
     def stream(self, final_target_Nm: float) -> Callable[[Bench], RunRecorder]:
         """What the run calls with the built bench to get the live listener."""
-        from .recording import RecordingError, RunRecorder, run_blueprint
+        from .recording import Marks, RecordingError, RunRecorder, run_blueprint
 
         def listener_for(bench: Bench) -> RunRecorder:
             if self.rec is None:
                 raise RecordingError("the live session is not open")
-            self.rec.send_blueprint(run_blueprint(bench.drivetrain.model))
+            self.rec.send_blueprint(run_blueprint(bench.drivetrain.model,
+                                                  Marks.of(bench, final_target_Nm)))
             self.recorder = RunRecorder(self.rec, bench, final_target_Nm)
             return self.recorder
         return listener_for
