@@ -356,11 +356,11 @@ def _engine(controller: Controller) -> tuple[Callable, ControllerKernel]:
 
 @dataclass
 class Plant:
-    """A plant as `run_samples` sees it (see the module docstring): its step function with its
-    constants, its state arrays (`qpos`, `qvel`, `act`, `clock`, MuJoCo's coordinates), `failed`
-    (int32[1], > 0 once its numerics failed: MuJoCo's bad-acceleration warning count), the
-    voltage the drive holds at t = 0, and `running()`, the block within which it may be stepped
-    (it yields the warnings raised there, a `callbacks.WarningLog`)."""
+    """A plant for the loop (module docstring): its step function and constants, its state
+    arrays in MuJoCo's coordinates, `failed` (int32[1], > 0 once its numerics failed: the run
+    stops as unstable), the voltage the drive holds at t = 0, and `running()`, a context
+    manager around the run that yields its callbacks.WarningLog. `owners` keeps alive what the
+    raw addresses in `ints` point into."""
 
     step: Callable
     ints: np.ndarray
@@ -373,12 +373,28 @@ class Plant:
     failed: np.ndarray
     held_V: float
     running: Callable[[], contextlib.AbstractContextManager[callbacks.WarningLog]]
+    owners: tuple = ()
 
 
-def mujoco_plant(bench: Bench, model: mujoco.MjModel, n_steps: int) -> Plant:
-    """The MuJoCo plant of `bench` on `model` (already set to the run's step and integrator),
-    at rest at t = 0 (preloaded if asked), its tool on the profile for `n_steps` steps."""
-    train = bench.drivetrain
+def n_control_samples(bench: Bench) -> int:
+    """Control samples of a run: enough periods to cover the whole profile."""
+    period_s = bench.run.substeps() * bench.run.timestep_s
+    return math.ceil(bench.profile.duration_s / period_s - 1e-9)
+
+
+def mujoco_plant(bench: Bench) -> Plant:
+    """MuJoCo integrating the MJCF (`mujoco_step`): a copy of the model with the run's step and
+    integrator, the tool drive, the compiled (or Python) circuit callback, at rest (preloaded)."""
+    train, run = bench.drivetrain, bench.run
+    model = copy.deepcopy(train.model)
+    model.opt.timestep = run.timestep_s
+    model.opt.integrator = INTEGRATORS[run.integrator]
+    # The loop reads the sensors from the state itself: MuJoCo's sensor stage never runs.
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+    n_steps = n_control_samples(bench) * run.substeps()
+    plant = train.parameters()
+    circuit = ArmatureCircuit(plant.resistance_ohm, plant.inductance_H,
+                              plant.torque_constant_Nm_per_A, plant.voltage_limit_V)
     drive = callbacks.ToolDrive(model, train.tool_joint, bench.profile, n_steps)
     d = mujoco.MjData(model)
     layout = mjlayout.derive(model)
@@ -388,12 +404,11 @@ def mujoco_plant(bench: Bench, model: mujoco.MjModel, n_steps: int) -> Plant:
     ints = np.array([mjlayout.function_address("mj_step"), model._address, d._address,
                      d.ctrl[motor:].ctypes.data, d.qfrc_applied[drive.dof:].ctypes.data,
                      drive.qpos, drive.dof], dtype=np.int64)
+    clock = mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double)
     failed = mjlayout.scalar_view(
         d._address + layout.warning_number
         + layout.warning_stride * int(mujoco.mjtWarning.mjWARN_BADQACC), ctypes.c_int32)
-    p = train.parameters()
-    act_dyn = _circuit_callback(motor, ArmatureCircuit(
-        p.resistance_ohm, p.inductance_H, p.torque_constant_Nm_per_A, p.voltage_limit_V), layout)
+    act_dyn = _circuit_callback(motor, circuit, layout)
 
     @contextlib.contextmanager
     def running() -> Iterator[callbacks.WarningLog]:
@@ -401,16 +416,10 @@ def mujoco_plant(bench: Bench, model: mujoco.MjModel, n_steps: int) -> Plant:
                 compiled.python_call(*ints[:3], lambda: mujoco.mj_step(model, d)):
             yield warnings
 
-    return Plant(compiled.ready(mujoco_step) if compiled.ENABLED else mujoco_step, ints,
-                 np.array([drive.inertia_kgm2, drive.wn]), drive.table, d.qpos, d.qvel, d.act,
-                 mjlayout.scalar_view(d._address + layout.data_time, ctypes.c_double), failed,
-                 held, running)
-
-
-def n_control_samples(bench: Bench) -> int:
-    """Control samples of a run: enough periods to cover the whole profile."""
-    period_s = bench.run.substeps() * bench.run.timestep_s
-    return math.ceil(bench.profile.duration_s / period_s - 1e-9)
+    step = compiled.ready(mujoco_step) if compiled.ENABLED else mujoco_step
+    return Plant(step=step, ints=ints, reals=np.array([drive.inertia_kgm2, drive.wn]),
+                 table=drive.table, qpos=d.qpos, qvel=d.qvel, act=d.act, clock=clock,
+                 failed=failed, held_V=held, running=running, owners=(model, d))
 
 
 def simulate(bench: Bench, listener: Listener | None = None,
@@ -419,27 +428,20 @@ def simulate(bench: Bench, listener: Listener | None = None,
 
     `listener`, if given, receives the trace in chunks of `chunk_samples` control samples while
     the run goes on (for live streaming), and the remainder at the end."""
-    train, run = bench.drivetrain, bench.run
-    model = copy.deepcopy(train.model)
-    model.opt.timestep = run.timestep_s
-    model.opt.integrator = INTEGRATORS[run.integrator]
-    # The loop reads the sensors from the state itself: MuJoCo's sensor stage never runs.
-    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-    plant = mujoco_plant(bench, model, n_control_samples(bench) * run.substeps())
-    return run_plant(bench, plant, listener, chunk_samples)
+    return run_plant(bench, mujoco_plant(bench), listener, chunk_samples)
 
 
 def run_plant(bench: Bench, plant: Plant, listener: Listener | None = None,
               chunk_samples: int = 200) -> Trace:
     """Run the loop on `plant` through the whole tool profile and return the trace (see
-    `simulate`; the exact engine's plant is `exact.exact_plant`)."""
+    `simulate`)."""
     train, run = bench.drivetrain, bench.run
     model = train.model
     substeps = run.substeps()
     n_samples = n_control_samples(bench)
-    params = train.parameters()
+    parameters = train.parameters()
     spring_coef = tendon_coefficients(model, train.spring_tendon)  # hinges: dof = qpos
-    k_s = params.spring_stiffness_Nm_per_rad
+    k_s = parameters.spring_stiffness_Nm_per_rad
     window = round(run.limit_cycle_window_s * run.control_rate_Hz)
     rec = _Recorder(n_samples, substeps, model.nq, model.nv, bench.controller.telemetry_keys,
                     window)
@@ -449,7 +451,7 @@ def run_plant(bench: Bench, plant: Plant, listener: Listener | None = None,
     sensors = _sensor_sources(train, model)
     setup = np.array([substeps, run.delay_samples, n_samples, sensors["rotor_qpos"],
                       sensors["rotor_dof"], train.current_act, window], dtype=np.int64)
-    reals = np.array([k_s, params.voltage_limit_V, run.divergence_error_Nm,
+    reals = np.array([k_s, parameters.voltage_limit_V, run.divergence_error_Nm,
                       train.transducer_stiffness_Nm_per_rad, sensors["length0"],
                       SATURATED_SHARE])
     draws = bench.sensors.draws(n_samples)
@@ -472,8 +474,8 @@ def run_plant(bench: Bench, plant: Plant, listener: Listener | None = None,
                              plant.failed, rec.info, min(n_samples, rec.counters[0] + chunk))
                 if ended == RUNNING and listener is not None:
                     sent = _send_chunk(listener, bench, rec, spring_coef, k_s, sent)
-            status, message = _ending(ended, rec.info, warnings, run, params.voltage_limit_V,
-                                      window)
+            status, message = _ending(ended, rec.info, warnings, run,
+                                      parameters.voltage_limit_V, window)
         except KeyboardInterrupt:
             status, message = "interrupted", "interrupted by the user"
         except Exception as exc:  # noqa: BLE001 - any failure keeps the partial trace
