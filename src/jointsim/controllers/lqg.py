@@ -158,14 +158,14 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
         state[_HELD] = R * current
         state[_STARTED] = 1.0
     kalman_correct(filter_form, 7, 3, x, np.array([current, angle, torque]))
-    now = x.copy()
-    torque_now = (smoothed_derivatives(smooth, now[3])[0] + screw_inertia * now[5]
+    tool_angle, tool_speed, tool_accel, disturbance = x[3], x[4], x[5], x[6]  # at this instant
+    torque_now = (smoothed_derivatives(smooth, tool_angle)[0] + screw_inertia * tool_accel
                   + scheduled_torque(schedule, time_s))
     acting_time = time_s
     if delay != 0.0:
         kalman_predict(filter_form, 7, x, state[_HELD])
         acting_time += period
-    ahead = x.copy()
+    ahead = x  # where the command acts; x changes again only after its last use
     torque_r, rate_r, speed_r, accel_r, jerk_r = reference_values(
         smooth, k_s, screw_inertia, ahead[3], ahead[4], ahead[5],
         scheduled_torque(schedule, acting_time))
@@ -190,8 +190,9 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     else:
         kalman_predict(filter_form, 7, x, command)
     # Telemetry at the measurement instant, so that it lines up with the trace.
-    telemetry[0], telemetry[1] = now[3] + torque_now / k_s, torque_now
-    telemetry[2], telemetry[3], telemetry[4], telemetry[5] = now[3], now[4], now[5], now[6]
+    telemetry[0], telemetry[1] = tool_angle + torque_now / k_s, torque_now
+    telemetry[2], telemetry[3] = tool_angle, tool_speed
+    telemetry[4], telemetry[5] = tool_accel, disturbance
     telemetry[6], telemetry[7] = v_ff, state[_INTEGRAL]
     return command
 

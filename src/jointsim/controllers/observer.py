@@ -160,14 +160,21 @@ def kalman_correct(form: np.ndarray, n: int, p: int, x: np.ndarray, y: np.ndarra
     """x(k|k) = x(k|k-1) + M (y(k) - C x(k|k-1)), in place."""
     C = form[n * n + n:n * n + n + p * n].reshape(p, n)
     gain = form[n * n + n + p * n:n * n + n + 2 * p * n].reshape(p, n).T
-    x[:] = x + gain @ (y - C @ x)
+    innovation = C @ x
+    for i in range(p):  # element by element: the same arithmetic as `y - C x`, no temporary
+        innovation[i] = y[i] - innovation[i]
+    correction = gain @ innovation
+    for i in range(n):
+        x[i] += correction[i]
 
 
 @jit()
 def kalman_predict(form: np.ndarray, n: int, x: np.ndarray, u: float) -> None:
     """x(k+1|k) = Ad x(k|k) + Bd u(k), in place."""
     Ad = form[:n * n].reshape(n, n)
-    x[:] = Ad @ x + form[n * n:n * n + n] * u
+    predicted = Ad @ x
+    for i in range(n):  # the same arithmetic as `Ad x + Bd u`, without the temporaries
+        x[i] = predicted[i] + form[n * n + i] * u
 
 
 @dataclass(frozen=True)
