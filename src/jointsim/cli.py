@@ -215,24 +215,28 @@ def _verdict(ok: bool) -> str:
 
 def summary(result: RunResult) -> str:
     """The short terminal summary of a run; an unfinished run's verdicts are 'not evaluated'."""
-    from .metrics import R1_FRACTION, R2_LIMIT_DEG
-    from .scenario import run_label
+    from .metrics import R0_FRACTION, R1_FRACTION, R2_LIMIT_DEG
+    from .scenario import joint_label, run_label
 
     s, m = result.scenario, result.metrics
     final = s.joint.final_target_Nm
     done = m["status"] == "completed"
     unfinished = f"not evaluated ({m['status']} at t = {m['sim_time_s']:.4f} s)"
+    r0 = f"R0 {_verdict(m['R0_pass'])} (limit {R0_FRACTION * final:.2f} Nm)" if done else \
+        f"R0 {unfinished}"
     r1 = f"R1 {_verdict(m['R1_pass'])} (limit {R1_FRACTION * final:.2f} Nm)" if done else \
         f"R1 {unfinished}"
     r2 = f"R2 {_verdict(m['R2_pass'])} (limit {R2_LIMIT_DEG:g} deg)" if done else \
         f"R2 {unfinished}"
     lines = [
         f"jointsim run: {run_label(s)}  (scenario {s.name}, drivetrain {s.drivetrain.name}, "
-        f"joint {s.joint.name}, controller {s.controller}, {s.run.control_rate_Hz / 1e3:g} kHz, "
-        f"delay {s.run.delay_samples} sample)",
+        f"joint {joint_label(s.joint)}, controller {s.controller}, "
+        f"{s.run.control_rate_Hz / 1e3:g} kHz, delay {s.run.delay_samples} sample)",
         f"  profile: rundown {m['profile_rundown_s'] * 1e3:.2f} ms, first stage "
         f"{m['profile_first_stage_s'] * 1e3:.2f} ms, second stage "
         f"{m['profile_second_stage_s'] * 1e3:.2f} ms",
+        f"  max |T_m - T_ideal| before snug {m['max_torque_error_before_snug_Nm']:8.3f} Nm "
+        f"({100 * m['max_torque_error_before_snug_Nm'] / final:.2f} % of T_final)   {r0}",
         f"  max |T_m - T_ideal| after snug  {m['max_torque_error_after_snug_Nm']:8.3f} Nm "
         f"({m['max_torque_error_pct']:.2f} % of T_final)   {r1}",
         f"  rms error after snug            {m['rms_torque_error_after_snug_Nm']:8.3f} Nm",

@@ -14,6 +14,7 @@ every default filled.
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -93,7 +94,7 @@ def _parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
-    if keys == ["model", "drivetrain"] and isinstance(value, str):
+    if keys in (["model", "drivetrain"], ["joint", "curve"]) and isinstance(value, str):
         value = str(Path(value).resolve())  # given on the command line: relative to the cwd
     return keys, value
 
@@ -139,6 +140,7 @@ def parse_scenario(raw: Mapping[str, Any], source: Path | str, base_dir: Path) -
         raise ScenarioError(f"{where} [model]: 'drivetrain' must be a path string")
     sections = {name: from_mapping(cls, _section(raw, name, where), f"{where} [{name}]")
                 for name, cls in SECTIONS.items()}
+    sections["joint"] = _curve_resolved(sections["joint"], base_dir)
     name, params = _controller_section(_section(raw, "controller", where), where)
     _check_consistency(sections, where)
     return Scenario(
@@ -149,6 +151,14 @@ def parse_scenario(raw: Mapping[str, Any], source: Path | str, base_dir: Path) -
         controller_params=params,
         **sections,
     )
+
+
+def _curve_resolved(joint: JointSettings, base_dir: Path) -> JointSettings:
+    """The joint with its measured curve's path made absolute (a path in a file is relative to
+    the file)."""
+    if joint.curve is None:
+        return joint
+    return dataclasses.replace(joint, curve=str((base_dir / joint.curve).resolve()))
 
 
 def _controller_section(section: Mapping[str, Any], where: str) -> tuple[str, Any]:
@@ -312,7 +322,14 @@ def run_label(scenario: Scenario) -> str:
     'two_stage_hard-soft-pid-20kHz' (folder names, summaries, recordings)."""
     rate = scenario.run.control_rate_Hz
     rate_text = f"{rate / 1e3:g}kHz" if rate >= 1e3 else f"{rate:g}Hz"
-    return f"{scenario.name}-{scenario.joint.name}-{scenario.controller}-{rate_text}"
+    return f"{scenario.name}-{joint_label(scenario.joint)}-{scenario.controller}-{rate_text}"
+
+
+def joint_label(joint: JointSettings) -> str:
+    """The joint in a name: 'hard' for the two-zone law, 'hard+yield', 'measured_<curve>'."""
+    if joint.law == "measured":
+        return f"measured_{Path(joint.curve).stem}"
+    return joint.name if joint.law == "two_zone" else f"{joint.name}+{joint.law}"
 
 
 def build_bench(scenario: Scenario) -> Bench:

@@ -126,6 +126,14 @@ def _plateau(name: str, gap_rad: float, speed_rad_s: float, target: str, target_
     return gap_rad / speed_rad_s
 
 
+def _target_angle(law: JointLaw, name: str, torque_Nm: float) -> float:
+    """The angle at which the joint reaches a target; a target it cannot reach is refused."""
+    try:
+        return law.angle_at_torque(torque_Nm)
+    except ValueError as exc:
+        raise ProfileError(f"infeasible tool profile: the {name} target: {exc}") from None
+
+
 def two_stage_profile(tool: ToolSettings, law: JointLaw, first_target_Nm: float,
                       final_target_Nm: float) -> SpeedProfile:
     """The SPEC's two-stage profile with dt2, dt4 and dt8 solved from the joint law."""
@@ -133,8 +141,8 @@ def two_stage_profile(tool: ToolSettings, law: JointLaw, first_target_Nm: float,
     w2 = rpm_to_rad_s(tool.first_speed_rpm)
     w3 = rpm_to_rad_s(tool.second_speed_rpm)
     snug = law.snug_angle_rad
-    first = law.angle_at_torque(first_target_Nm)
-    final = law.angle_at_torque(final_target_Nm)
+    first, final = (_target_angle(law, name, torque) for name, torque in
+                    (("first", first_target_Nm), ("final", final_target_Nm)))
 
     ramps_to_snug = 0.5 * w1 * tool.ramp_up_s + 0.5 * (w1 + w2) * tool.snug_slowdown_s
     dt2 = _plateau("rundown", snug - ramps_to_snug, w1, "snug angle", snug, law,
