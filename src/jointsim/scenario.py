@@ -226,19 +226,24 @@ def _blame_command_line(error: ScenarioError, raw: dict[str, Any],
                         overrides: Sequence[Override], source: Path, base_dir: Path
                         ) -> ScenarioError:
     """The error with the override that caused it named instead of the file: the first
-    override after which the scenario no longer parses (the file itself parses alone)."""
+    override after which the scenario fails as it does with all of them (the file itself parses
+    alone). An earlier failure with another message is a key still waiting for the next
+    override (e.g. `joint.law="yield"` before its `joint.yield_torque_Nm`)."""
     if not overrides:
         return error
     try:
         parse_scenario(raw, source, base_dir)
     except ScenarioError:
         return error  # the file is at fault by itself
+    complaint = str(error).removeprefix(str(source))
     for n in range(1, len(overrides) + 1):
         origin, _ = _origin_and_text(overrides[n - 1])
         try:
             parse_scenario(apply_overrides(raw, overrides[:n]), origin, base_dir)
         except ScenarioError as exc:
             message = str(exc)
+            if n < len(overrides) and message.removeprefix(origin) != complaint:
+                continue
             if message.startswith(origin):
                 message = f"command line {message}"
             return ScenarioError(message)
