@@ -30,34 +30,35 @@ C, FINAL, SNUG = 5.0, 50.0, 4.0 * math.pi  # defaults: c = 0.1 T_final, 2 turns
 K_HARD = (FINAL - C) / (30 * DEG)
 
 
-def reference_yield(theta, k, t_y, k_p):
+def reference_yield(theta, k, t_y, k_p, snug=SNUG):
     """Three zones from the definition: c, then c + k (theta - snug), then T_y + k_p (...)."""
-    theta_y = SNUG + (t_y - C) / k
-    return np.piecewise(theta, [theta <= SNUG, (theta > SNUG) & (theta <= theta_y),
+    theta_y = snug + (t_y - C) / k
+    return np.piecewise(theta, [theta <= snug, (theta > snug) & (theta <= theta_y),
                                 theta > theta_y],
-                        [C, lambda t: C + k * (t - SNUG), lambda t: t_y + k_p * (t - theta_y)])
+                        [C, lambda t: C + k * (t - snug), lambda t: t_y + k_p * (t - theta_y)])
 
 
-def reference_alignment(theta, k, width):
+def reference_alignment(theta, k, width, snug=SNUG):
     """The slope rises linearly 0 -> k over [snug - width, snug]: integrate it by hand."""
-    start = SNUG - width
+    start = snug - width
     x = np.clip(theta - start, 0.0, width)
-    return C + k * x**2 / (2 * width) + k * np.maximum(theta - SNUG, 0.0)
+    return C + k * x**2 / (2 * width) + k * np.maximum(theta - snug, 0.0)
 
 
-def reference_ramp(theta, c_end, k):
+def reference_ramp(theta, c_end, k, snug=SNUG):
     """Linear c -> c_end over [0, snug] (c before the start of rundown), then rate k."""
-    rundown = C + (c_end - C) * np.maximum(theta, 0.0) / SNUG
-    return np.where(theta <= SNUG, rundown, c_end + k * (theta - SNUG))
+    rundown = C + (c_end - C) * np.maximum(theta, 0.0) / snug
+    return np.where(theta <= snug, rundown, c_end + k * (theta - snug))
 
 
 LAWS = {
     "yield": (dict(law="yield", yield_torque_Nm=40.0, plastic_rate_Nm_per_rad=20.0),
-              lambda t: reference_yield(t, K_HARD, 40.0, 20.0)),
+              lambda t, snug=SNUG: reference_yield(t, K_HARD, 40.0, 20.0, snug)),
     "alignment": (dict(law="alignment", alignment_deg=5.0),
-                  lambda t: reference_alignment(t, K_HARD, 5 * DEG)),
+                  lambda t, snug=SNUG: reference_alignment(t, K_HARD, 5 * DEG, snug)),
     "prevailing_ramp": (dict(law="prevailing_ramp", prevailing_end_Nm=8.0),
-                        lambda t: reference_ramp(t, 8.0, (FINAL - 8.0) / (30 * DEG))),
+                        lambda t, snug=SNUG: reference_ramp(t, 8.0, (FINAL - 8.0) / (30 * DEG),
+                                                            snug)),
 }
 ANGLES = st.floats(min_value=-1.0, max_value=SNUG + 2.0, allow_nan=False)
 
@@ -273,19 +274,35 @@ SHORT = ["joint.rundown_turns=0.5", "tool.ramp_up_s=0.02", "tool.pause_s=0.01",
          "tool.second_ramp_s=0.02", "tool.final_hold_s=0.01"]
 
 
-@pytest.mark.parametrize("law", [
-    ['joint.law="yield"', "joint.yield_torque_Nm=40.0", "joint.plastic_rate_Nm_per_rad=20.0"],
-    ['joint.law="alignment"', "joint.alignment_deg=3.0"],
-    ['joint.law="prevailing_ramp"', "joint.prevailing_end_Nm=8.0"],
-], ids=["yield", "alignment", "prevailing_ramp"])
-def test_short_closed_loop_run_per_law_with_compiled_kernel(law):
-    scenario = load_scenario(overrides=[*law, *SHORT])
+def as_overrides(keys):
+    return [f"joint.{key}={value!r}".replace("'", '"') for key, value in keys.items()]
+
+
+def check_closed_loop(scenario, reference):
+    """A short run completes with the compiled kernel, and at the final standstill (after the
+    first 5 ms of the hold) the tool feels the law's definition at the profile's final angle,
+    within R1's 1 % of T_final."""
     bench = build_bench(scenario)
     assert bench.controller.kernel() is not None  # not fallen back to Python
     result = run_bench(scenario, bench)
     assert result.metrics["status"] == "completed"
-    # The bench still makes the tool feel the law: the final torque near T_final.
-    assert result.metrics["max_torque_error_after_snug_Nm"] < 0.05 * FINAL
+    fine = result.trace.fine
+    hold = fine["time_s"] > bench.profile.segment("final hold").start_s + 0.005
+    final_angle = bench.profile.segment("final hold").start_angle_rad
+    expected = float(np.asarray(reference(np.array([final_angle])))[0])
+    assert expected > FINAL  # the stop ramp overshoots the target
+    np.testing.assert_allclose(fine["spring_torque_Nm"][hold], expected, atol=0.01 * FINAL)
+    # All along, the law's definition at the tool's angle (J_s a_t is below 0.01 Nm here).
+    along = np.abs(fine["spring_torque_Nm"] - reference(fine["tool_angle_rad"]))
+    print(f"max |T_m - T_definition| = {along.max():.3f} Nm")
+    assert along.max() < 0.02 * FINAL
+
+
+@pytest.mark.parametrize("name", LAWS)
+def test_short_closed_loop_run_per_law_with_compiled_kernel(name):
+    keys, reference = LAWS[name]
+    scenario = load_scenario(overrides=[*as_overrides(keys), *SHORT])
+    check_closed_loop(scenario, lambda t: reference(t, snug=math.pi))
 
 
 def test_short_closed_loop_run_on_a_measured_curve(tmp_path):
@@ -295,8 +312,6 @@ def test_short_closed_loop_run_on_a_measured_curve(tmp_path):
     path = write_csv(tmp_path / "short.csv", ["angle_deg,torque_Nm"] + [
         f"{a - 540.0},{t}" for a, t in zip(angles[keep], torques[keep], strict=True)])
     scenario = load_scenario(overrides=['joint.law="measured"', f'joint.curve="{path}"', *SHORT])
-    bench = build_bench(scenario)
-    assert bench.controller.kernel() is not None
-    result = run_bench(scenario, bench)
-    assert result.metrics["status"] == "completed"
-    assert result.metrics["max_torque_error_after_snug_Nm"] < 0.05 * FINAL
+    # 50 Nm is at 210 deg; the final stop carries the tool less than a degree on.
+    check_closed_loop(scenario, lambda t: np.interp(t, (angles[keep] - 540.0) * DEG,
+                                                    torques[keep]))
