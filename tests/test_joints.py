@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from jointsim.compiled import python_twin
 from jointsim.errors import ProfileError, ScenarioError
+from jointsim.ideal import simulate_ideal_joint
 from jointsim.runs import run_bench
 from jointsim.scenario import build_bench, load_scenario, tool_profile
 from jointsim.screw import (
@@ -54,8 +55,9 @@ def reference_ramp(theta, c_end, k, snug=SNUG):
 LAWS = {
     "yield": (dict(law="yield", yield_torque_Nm=40.0, plastic_rate_Nm_per_rad=20.0),
               lambda t, snug=SNUG: reference_yield(t, K_HARD, 40.0, 20.0, snug)),
-    "alignment": (dict(law="alignment", alignment_deg=5.0),
-                  lambda t, snug=SNUG: reference_alignment(t, K_HARD, 5 * DEG, snug)),
+    "alignment": (dict(law="alignment", alignment_deg=5.0),  # hard: T_final 30 deg past snug
+                  lambda t, snug=SNUG: reference_alignment(t, (FINAL - C) / (32.5 * DEG),
+                                                           5 * DEG, snug)),
     "prevailing_ramp": (dict(law="prevailing_ramp", prevailing_end_Nm=8.0),
                         lambda t, snug=SNUG: reference_ramp(t, 8.0, (FINAL - 8.0) / (30 * DEG),
                                                             snug)),
@@ -107,11 +109,11 @@ def test_yield_point_and_slopes_on_either_side():
 
 def test_alignment_zone_is_smooth_and_ends_at_snug():
     law = law_of("alignment")
-    width = 5 * DEG
-    assert float(law.torque(SNUG)) == pytest.approx(C + K_HARD * width / 2)
+    width, k = 5 * DEG, (FINAL - C) / (32.5 * DEG)
+    assert float(law.torque(SNUG)) == pytest.approx(C + k * width / 2)
     assert float(law.slope(SNUG - width)) == pytest.approx(0.0)
-    assert float(law.slope(SNUG - width / 2)) == pytest.approx(K_HARD / 2)
-    assert float(law.slope(SNUG)) == pytest.approx(K_HARD)
+    assert float(law.slope(SNUG - width / 2)) == pytest.approx(k / 2)
+    assert float(law.slope(SNUG)) == pytest.approx(k)
 
 
 @pytest.mark.parametrize("name", [*LAWS, "measured"])
@@ -132,7 +134,8 @@ def test_angle_at_torque_is_the_first_angle_reaching_it(name, fraction):
        joint=st.sampled_from([("hard", 30.0), ("soft", 720.0)]))
 def test_iso_5393_presets_reach_any_target_at_their_angle_past_snug(final, joint):
     name, degrees = joint
-    for extra in ({}, dict(law="prevailing_ramp", prevailing_end_Nm=0.2 * final)):
+    for extra in ({}, dict(law="prevailing_ramp", prevailing_end_Nm=0.2 * final),
+                  dict(law="alignment", alignment_deg=25.0)):
         law = build_joint(JointSettings(name=name, final_target_Nm=final,
                                         first_target_Nm=0.5 * final, **extra))
         past = law.angle_at_torque(final) - law.snug_angle_rad
@@ -315,3 +318,29 @@ def test_short_closed_loop_run_on_a_measured_curve(tmp_path):
     # 50 Nm is at 210 deg; the final stop carries the tool less than a degree on.
     check_closed_loop(scenario, lambda t: np.interp(t, (angles[keep] - 540.0) * DEG,
                                                     torques[keep]))
+
+
+def test_ideal_joint_model_gives_the_yield_law_as_physics():
+    """The ideal joint (a real screw in MuJoCo, the law through mjcb_passive) on the short
+    profile: the torque the tool feels is J_s a_t + the yield law's definition."""
+    keys, reference = LAWS["yield"]
+    scenario = load_scenario(overrides=[*as_overrides(keys), *SHORT])
+    law = build_joint(scenario.joint)
+    profile = tool_profile(scenario, law)
+    run = simulate_ideal_joint(law, profile)
+    angle, _, accel = profile.sample(run.time_s)
+    expected = run.screw_inertia_kgm2 * accel + reference(angle, snug=math.pi)
+    assert np.abs(run.felt_torque_Nm - expected).max() < 5e-3  # the coupling's compliance
+    assert run.felt_torque_Nm.max() > FINAL
+
+
+def test_table_kind_in_the_loop_gives_the_two_zone_run_for_the_same_law():
+    """A prevailing ramp from c to c is the two-zone law as a TABLE form: the closed loop (same
+    seed, same noise) must give the two-zone run's torques up to rounding."""
+    runs = [run_bench(scenario, build_bench(scenario)) for scenario in (
+        load_scenario(overrides=SHORT),
+        load_scenario(overrides=['joint.law="prevailing_ramp"', "joint.prevailing_end_Nm=5.0",
+                                 *SHORT]))]
+    two_zone, table = (run.trace.fine["spring_torque_Nm"] for run in runs)
+    assert two_zone.shape == table.shape
+    assert np.abs(two_zone - table).max() < 1e-6

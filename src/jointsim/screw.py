@@ -13,7 +13,8 @@ joint is a new object, not an edit of the simulation loop. The joint library (`[
 The rate k of the analytic laws is the named joint's (`hard`/`soft`: ISO 5393, 30 and 720 deg
 from snug to T_final for any T_final; `stiffest`; `custom`). All but `two_zone` are
 `PiecewiseJoint`s: knots with a torque and, per segment, a start and end slope (quadratic
-segments, linear when both slopes agree), which covers every law above.
+segments, linear when both slopes agree), which covers every law above; the two-zone law keeps
+its own compiled kind so that its arithmetic, and the default run, stay what they were.
 
 Compiled controllers evaluate the law inside numba code: a law that has a compiled form gives
 `compiled_form()`, a float array that `law_torque` and `law_slope` evaluate, padded to
@@ -243,6 +244,10 @@ class PiecewiseJoint:
         n = len(self.angles_rad)
         if not 1 <= n <= MAX_KNOTS:
             raise ValueError(f"{self.description}: {n} knots; a joint law takes 1 to {MAX_KNOTS}")
+        if not len(self.torques_Nm) == len(self.start_slopes) == len(self.end_slopes) == n:
+            raise ValueError(f"{self.description}: one torque and two slopes per knot")
+        if self.start_slopes[-1] != self.end_slopes[-1]:
+            raise ValueError(f"{self.description}: past the last knot the slope is constant")
         if np.any(np.diff(self.angles_rad) <= 0.0):
             raise ValueError(f"{self.description}: knot angles must increase strictly")
 
@@ -362,13 +367,17 @@ def measured_joint(angles_rad: np.ndarray, torques_Nm: np.ndarray, snug_angle_ra
                           slopes, slopes)
 
 
-def named_rate_Nm_per_rad(settings: JointSettings, snug_torque_Nm: float) -> float:
-    """Joint rate k of the named joints of SPEC section 2: ISO 5393 hard/soft (30/720 deg from
-    the torque at snug to T_final, for any T_final), the study's bound, or 'custom'."""
+def named_rate_Nm_per_rad(settings: JointSettings, snug_torque_Nm: float,
+                          lead_rad: float = 0.0) -> float:
+    """Joint rate k of the named joints of SPEC section 2: ISO 5393 hard/soft (the law reaches
+    T_final 30/720 deg past snug, for any T_final), the study's bound, or 'custom'.
+
+    `snug_torque_Nm` is the torque the elastic line starts from at snug, less k `lead_rad`
+    (the alignment zone's rise, k theta_a / 2: it is part of the 30 deg budget's torque)."""
     final = settings.final_target_Nm
     rates = {
-        "hard": (final - snug_torque_Nm) / deg_to_rad(30.0),
-        "soft": (final - snug_torque_Nm) / deg_to_rad(720.0),
+        "hard": (final - snug_torque_Nm) / (deg_to_rad(30.0) + lead_rad),
+        "soft": (final - snug_torque_Nm) / (deg_to_rad(720.0) + lead_rad),
         "stiffest": final / deg_to_rad(10.0),
     }
     if settings.name == "custom":
@@ -410,6 +419,8 @@ def build_joint(settings: JointSettings) -> JointLaw:
                                 f"first_target_Nm = {settings.first_target_Nm:g}")
         return prevailing_ramp_joint(prevailing, end,
                                      named_rate_Nm_per_rad(settings, end), snug)
+    if settings.law == "alignment":
+        return _alignment(settings, prevailing, snug)
     rate = named_rate_Nm_per_rad(settings, prevailing)
     if settings.law == "yield":
         if not settings.yield_torque_Nm > prevailing:
@@ -417,14 +428,18 @@ def build_joint(settings: JointSettings) -> JointLaw:
                                 f"must be above the prevailing torque {prevailing:g} Nm")
         return yield_joint(prevailing, rate, snug, settings.yield_torque_Nm,
                            settings.plastic_rate_Nm_per_rad)
-    if settings.law == "alignment":
-        alignment = deg_to_rad(settings.alignment_deg)
-        if not alignment < snug:
-            raise ScenarioError(f"[joint]: 'alignment_deg' = {settings.alignment_deg:g} must be "
-                                f"below the snug angle, {math.degrees(snug):g} deg "
-                                f"(rundown_turns)")
-        return alignment_joint(prevailing, rate, snug, alignment)
     return TwoZoneJoint(prevailing_Nm=prevailing, rate_Nm_per_rad=rate, snug_angle_rad=snug)
+
+
+def _alignment(settings: JointSettings, prevailing_Nm: float, snug_rad: float
+               ) -> PiecewiseJoint:
+    alignment = deg_to_rad(settings.alignment_deg)
+    if not alignment < snug_rad:
+        raise ScenarioError(f"[joint]: 'alignment_deg' = {settings.alignment_deg:g} must be "
+                            f"below the snug angle, {math.degrees(snug_rad):g} deg "
+                            f"(rundown_turns)")
+    rate = named_rate_Nm_per_rad(settings, prevailing_Nm, lead_rad=0.5 * alignment)
+    return alignment_joint(prevailing_Nm, rate, snug_rad, alignment)
 
 
 def _check_targets(prevailing_Nm: float, settings: JointSettings) -> None:
