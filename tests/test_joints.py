@@ -344,3 +344,10 @@ def test_table_kind_in_the_loop_gives_the_two_zone_run_for_the_same_law():
     two_zone, table = (run.trace.fine["spring_torque_Nm"] for run in runs)
     assert two_zone.shape == table.shape
     assert np.abs(two_zone - table).max() < 1e-6
+
+
+def test_csv_from_a_spreadsheet_with_bom_and_crlf_is_read(tmp_path):
+    path = tmp_path / "excel.csv"
+    path.write_bytes("\ufeffangle_deg, torque_Nm\r\n0,5\r\n10,6\r\n".encode())
+    law = build_joint(JointSettings(law="measured", curve=str(path)))
+    assert float(law.torque(5 * DEG)) == pytest.approx(5.5)

@@ -30,7 +30,7 @@ def read_curve(path: Path, max_points: int) -> tuple[np.ndarray, np.ndarray]:
     """(angles rad, torques Nm) of a curve file of at most `max_points` points; ScenarioError
     naming the file and the line at fault."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet may write a BOM
     except FileNotFoundError:
         raise ScenarioError(f"{path}: curve file not found") from None
     except (OSError, UnicodeDecodeError) as exc:

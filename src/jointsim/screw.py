@@ -459,7 +459,10 @@ def _measured(settings: JointSettings, snug_angle_rad: float) -> PiecewiseJoint:
         raise ScenarioError(f"[joint]: first_target_Nm = {settings.first_target_Nm:g} must be "
                             f"below final_target_Nm = {settings.final_target_Nm:g}")
     path = Path(settings.curve)
-    angles, torques = read_curve(path, MAX_KNOTS)
+    try:
+        angles, torques = read_curve(path, MAX_KNOTS)
+    except ScenarioError as exc:
+        raise ScenarioError(f"[joint]: 'curve': {exc}") from None
     return measured_joint(angles, torques, snug_angle_rad, path.name)
 
 
