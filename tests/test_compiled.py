@@ -273,3 +273,25 @@ def test_a_law_without_compiled_form_runs_the_controller_in_python(name):
     for key, values in {**compiled_run.fine, **compiled_run.control}.items():
         np.testing.assert_array_equal({**python_run.fine, **python_run.control}[key], values,
                                       err_msg=key)
+
+
+def test_the_compile_cache_is_keyed_by_all_of_the_source(tmp_path, monkeypatch):
+    """A kernel keeps the constants it read from other modules (e.g. a law form's size), and
+    numba checks only the kernel's own file: any changed source must mean another cache folder,
+    and the folders of older sources are removed."""
+    package = tmp_path / "jointsim"
+    (package / "controllers").mkdir(parents=True)
+    (package / "screw.py").write_text("LAW_FORM_SIZE = 4\n")
+    (package / "controllers" / "lqg.py").write_text("from ..screw import LAW_FORM_SIZE\n")
+    monkeypatch.setattr(compiled, "PACKAGE_DIR", package)
+    compiled.source_digest.cache_clear()
+    try:
+        first = compiled.cache_folder()
+        first.mkdir(parents=True)
+        (package / "screw.py").write_text("LAW_FORM_SIZE = 4098\n")  # lqg.py itself unchanged
+        compiled.source_digest.cache_clear()
+        second = compiled.cache_folder()
+    finally:
+        compiled.source_digest.cache_clear()
+    assert first != second and second.parent == package / "__pycache__"
+    assert not first.exists()

@@ -1,9 +1,14 @@
 """Compiled code support: numba when it is there and enabled, plain Python otherwise.
 
 Every compiled function in jointsim is written once, as Python that numba can compile. `jit`
-compiles it with numba's on-disk cache (`cache=True`: the cache lives in `__pycache__` beside the
-installed source, or in numba's user cache folder when that is read-only; never in the working
-directory). With numba missing, or `NUMBA_DISABLE_JIT=1`, the same functions run as Python, and
+compiles it with numba's on-disk cache (`cache=True`) in a folder named after a digest of all of
+jointsim's source (`cache_folder`): numba checks only a function's own file, and a compiled
+function keeps the values of the constants it reads from other modules (a form size, an
+offset), so code changed anywhere must never load a cache compiled before the change. The folder
+is `__pycache__/numba-<digest>` inside the installed package, or `jointsim/numba-<digest>` in
+the user's cache folder when the package is read-only; never the working directory.
+
+With numba missing, or `NUMBA_DISABLE_JIT=1`, the same functions run as Python, and
 `ENABLED` is False: callers then take the plain-Python route (same arithmetic, same order).
 
 The controller kernels share one signature, `KERNEL_SIGNATURE`; the simulation loop takes a
@@ -15,9 +20,14 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
+import hashlib
 import os
+import shutil
+import tempfile
 import types as pytypes
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 try:
     import numba
@@ -28,6 +38,39 @@ except ImportError:  # pragma: no cover - numba is a dependency; this keeps Pyth
 
 ENABLED = numba is not None and os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
 """True when functions decorated with `jit` are compiled."""
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+@functools.cache
+def source_digest() -> str:
+    """A digest of jointsim's own source code: what was computed or compiled from other code
+    is never reused."""
+    digest = hashlib.sha256()
+    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+        digest.update(str(path.relative_to(PACKAGE_DIR)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def cache_folder() -> Path:
+    """Where numba keeps what it compiled from this source (see the module docstring); the
+    folders of other sources beside it are removed."""
+    name = f"numba-{source_digest()[:16]}"
+    for root in (PACKAGE_DIR / "__pycache__",
+                 Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jointsim"):
+        with contextlib.suppress(OSError):
+            root.mkdir(parents=True, exist_ok=True)
+            if os.access(root, os.W_OK):
+                for stale in root.glob("numba-*"):
+                    if stale.name != name:
+                        shutil.rmtree(stale, ignore_errors=True)
+                return root / name
+    return Path(tempfile.gettempdir()) / "jointsim" / name
+
+
+if ENABLED:
+    numba.config.CACHE_DIR = str(cache_folder())
 
 
 _PYTHON_SOURCES: set[Callable] = set()

@@ -19,13 +19,11 @@ import hashlib
 import os
 import pickle
 import tempfile
-from functools import cache
 from pathlib import Path
 from typing import Any
 
+from .compiled import source_digest
 from .controllers import Controller, DesignContext, build_controller
-
-PACKAGE_DIR = Path(__file__).resolve().parent
 
 
 def cache_dir() -> Path | None:
@@ -37,23 +35,13 @@ def cache_dir() -> Path | None:
     return Path(root) / "jointsim" / "designs"
 
 
-@cache
-def _code_digest() -> str:
-    """A digest of jointsim's source: designs from other code are never reused."""
-    digest = hashlib.sha256()
-    for path in sorted(PACKAGE_DIR.rglob("*.py")):
-        digest.update(str(path.relative_to(PACKAGE_DIR)).encode())
-        digest.update(path.read_bytes())
-    return digest.hexdigest()
-
-
 def design_key(name: str, params: Any, context: DesignContext) -> str | None:
     """The cache key of a design, or None if its inputs cannot be serialised."""
     try:
         inputs = pickle.dumps((name, params, context), protocol=4)
     except Exception:  # noqa: BLE001 - e.g. a lambda torque schedule: just not cached
         return None
-    return hashlib.sha256(_code_digest().encode() + inputs).hexdigest()
+    return hashlib.sha256(source_digest().encode() + inputs).hexdigest()
 
 
 def _load(path: Path) -> Controller | None:
