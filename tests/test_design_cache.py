@@ -63,3 +63,15 @@ def test_a_warm_run_does_not_import_python_control(tmp_path, controller):
     runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                            text=True, timeout=120) for _ in range(2)]
     assert [r.stdout.strip() for r in runs] == ["True", "False"], [r.stderr for r in runs]
+
+
+def test_a_stored_design_holds_compiled_functions_by_name_not_as_numba_pickles(tmp_path,
+                                                                              monkeypatch):
+    """Numba's own pickle of a dispatcher recompiles it from scratch when loaded (seconds)."""
+    monkeypatch.setenv("JOINTSIM_CACHE_DIR", str(tmp_path))
+    scenario = load_scenario(None, SHORT)
+    build_bench(scenario)
+    (stored,) = tmp_path.iterdir()
+    payload = stored.read_bytes()
+    assert b"lqg_update" in payload
+    assert b"numba.core.serialize" not in payload

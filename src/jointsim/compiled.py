@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import importlib
 import os
+import sys
 import types as pytypes
 from collections.abc import Callable, Iterator
 
@@ -62,6 +64,24 @@ def ready(fn: Callable) -> Callable:
         # As njit(signature) does: calls then convert to this signature, never recompile.
         fn.disable_compile()
     return fn
+
+
+def by_name(obj: object) -> tuple | None:
+    """A pickle reduction of a module-level `jit` function as its module and name, or None for
+    anything else. Numba pickles a dispatcher as itself, and loading that compiles it again from
+    scratch (seconds each); the module's own dispatcher is loaded from numba's cache."""
+    function = getattr(obj, "py_func", None) if numba is not None and \
+        isinstance(obj, numba.core.dispatcher.Dispatcher) else None
+    if function is None:
+        return None
+    module, name = function.__module__, function.__qualname__
+    if getattr(sys.modules.get(module), name, None) is not obj:
+        return None
+    return _module_attribute, (module, name)
+
+
+def _module_attribute(module: str, name: str) -> object:
+    return getattr(importlib.import_module(module), name)
 
 
 def python_twin(fn: Callable, replacements: dict[str, Callable]) -> Callable:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import os
 import pickle
 import tempfile
@@ -23,6 +24,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from .compiled import by_name
 from .controllers import Controller, DesignContext, build_controller
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -65,10 +67,20 @@ def _load(path: Path) -> Controller | None:
     return controller if isinstance(controller, Controller) else None
 
 
+class _Pickler(pickle.Pickler):
+    """Compiled functions by module and name (`compiled.by_name`): loading them is then a
+    numba cache load, not a compilation."""
+
+    def reducer_override(self, obj: object) -> object:
+        return by_name(obj) or NotImplemented
+
+
 def _store(path: Path, controller: Controller) -> None:
     """Write atomically (workers may store the same design at once)."""
     with contextlib.suppress(Exception):
-        payload = pickle.dumps(controller, protocol=pickle.HIGHEST_PROTOCOL)
+        buffer = io.BytesIO()
+        _Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(controller)
+        payload = buffer.getvalue()
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
         try:
