@@ -126,14 +126,15 @@ def redesign(bench: Bench, name: str, params: Any, factors: dict[str, float]) ->
 
 
 def run_case(base: Scenario, case: Case) -> dict[str, Any]:
-    """Simulate one case and return its row (the metrics.json keys plus the case fields)."""
+    """Simulate one case and return its row (the case fields, the engine that ran it and the
+    metrics.json keys)."""
     scenario = case_scenario(base, case)
     bench = build_bench(scenario)
     if case.condition == "model_error":
         redesign(bench, scenario.controller, scenario.controller_params,
                   corner_factors(case.case))
     metrics = run_bench(scenario, bench).metrics
-    return {**asdict(case), **metrics, "key": case.key}
+    return {**asdict(case), "engine": scenario.run.engine, **metrics, "key": case.key}
 
 
 def _from_json(value: Any) -> Any:
@@ -514,7 +515,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                                "options": options + [args.torque_step]})
     workers = min(args.workers or default_workers(), len(cases))
     print(f"jointsim evaluate: {len(cases)} runs into {out} on {workers} worker process"
-          f"{'es' if workers > 1 else ''}", flush=True)
+          f"{'es' if workers > 1 else ''}, engine {base.run.engine}", flush=True)
     settings = StepSettings()
     step_args = [(base, name, rate, delay, settings)
                  for name, rate, delay in itertools.product(controllers, rates, delays)]
