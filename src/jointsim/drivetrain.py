@@ -19,7 +19,6 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-import scipy.linalg
 
 from .errors import ModelError
 
@@ -338,7 +337,12 @@ def lump_bench(train: Drivetrain) -> Lumping:
              if t != train.spring_tendon and m.tendon_stiffness[t] > 0]
     constraints = np.array([tendon_coefficients(m, t)[bench] for t in rigid])
     constraints = constraints.reshape(-1, len(bench))
-    modes = scipy.linalg.null_space(constraints) if rigid else np.eye(len(bench))
+    if rigid:
+        import scipy.linalg  # only for a lumped train: a run of a two-mass one needs no scipy
+
+        modes = scipy.linalg.null_space(constraints)
+    else:
+        modes = np.eye(len(bench))
     rotor = int(np.flatnonzero(bench == train.rotor_dof)[0])
     if modes.shape[1] != 1 or abs(modes[rotor, 0]) < 1e-9:
         loose = [_name(m, mujoco.mjtObj.mjOBJ_JOINT, int(m.dof_jntid[bench[k]]))
@@ -365,6 +369,8 @@ def held_tool_modes_hz(train: Drivetrain) -> np.ndarray:
     bench = train.bench_dofs
     stiffness = stiffness_matrix(train.model)[np.ix_(bench, bench)]
     mass = mass_matrix(train.model)[np.ix_(bench, bench)]
+    import scipy.linalg  # see lump_bench
+
     omega2 = scipy.linalg.eigh(stiffness, mass, eigvals_only=True)
     return np.sqrt(np.clip(omega2, 0.0, None)) / (2.0 * np.pi)
 

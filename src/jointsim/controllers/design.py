@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from ..compiled import jit, python_twin
 from ..drivetrain import DrivetrainParameters
@@ -74,6 +73,8 @@ def zoh(A: np.ndarray, B: np.ndarray, period_s: float) -> tuple[np.ndarray, np.n
     n, m = B.shape
     block = np.zeros((n + m, n + m))
     block[:n, :n], block[:n, n:] = A, B
+    import scipy.linalg  # at design time only: a run of a cached design needs no scipy
+
     phi = scipy.linalg.expm(block * period_s)
     return phi[:n, :n], phi[:n, n:]
 

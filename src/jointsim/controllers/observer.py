@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from ..compiled import jit
 from ..params import param
@@ -108,6 +107,8 @@ def discrete_process_noise(A: np.ndarray, G: np.ndarray, psd: np.ndarray,
     block[:n, :n] = -A
     block[:n, n:] = G @ np.diag(psd) @ G.T
     block[n:, n:] = A.T
+    import scipy.linalg  # at design time only: a run of a cached design needs no scipy
+
     phi = scipy.linalg.expm(block * period_s)
     Ad = phi[n:, n:].T
     q = Ad @ phi[:n, n:]
