@@ -476,3 +476,12 @@ def test_the_pool_returns_every_result_and_reports_a_refused_task():
         with pytest.raises(JointsimError, match="--rates: 'nan' must be a finite rate"):
             list(pool.imap_unordered(_rate, [("20k",), ("nan",)]))
     assert not any(alive(pid) for pid in workers)
+
+
+def test_workers_run_one_blas_thread_each_unless_the_user_chose(monkeypatch):
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    with WorkerPool(1) as pool:
+        seen = dict(pool.imap_unordered(os.getenv, [("OPENBLAS_NUM_THREADS",),
+                                                          ("OMP_NUM_THREADS",)]))
+    assert seen == {0: "1", 1: "3"}

@@ -39,6 +39,8 @@ PREFETCH = 2
 """Tasks a worker holds at once: the one it runs and the next (so it never waits)."""
 PR_SET_PDEATHSIG = 1
 """prctl option (linux/prctl.h): the signal the kernel sends us when our parent dies."""
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Environment variables that set the BLAS libraries' thread counts."""
 _HEADER = struct.Struct("<Q")
 
 
@@ -144,7 +146,10 @@ class WorkerPool:
         self.selector = selectors.DefaultSelector()
 
     def __enter__(self) -> WorkerPool:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # One BLAS thread per worker unless the user chose: the workers are the parallelism,
+        # and BLAS threads on a design's small matrices only spin (measured: one worker used
+        # 25 % more CPU time and wall time for the same 40 runs with 2 BLAS threads).
+        env = {**dict.fromkeys(BLAS_THREADS, "1"), **os.environ, "PYTHONUNBUFFERED": "1"}
         try:
             for _ in range(self.n):
                 process = subprocess.Popen(
