@@ -28,6 +28,7 @@ from .errors import (
 if TYPE_CHECKING:
     from .runs import RunResult
 from .viewer import LOOPBACK, VIEWER_PORT, WEB_VIEWER_PORT
+from .workers import one_blas_thread
 
 JOINTS = ("hard", "soft", "stiffest", "custom")
 EVALUATE_CONTROLLERS = "pid,ff,ff_current,lqg"
@@ -297,6 +298,7 @@ def _interrupt(signum: int, frame: object) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     previous = signal.signal(signal.SIGTERM, _interrupt)  # a kill ends like Ctrl-C
+    one_blas_thread(os.environ)  # before numpy loads
     try:
         args = build_parser().parse_args(argv)
         return args.handler(args)

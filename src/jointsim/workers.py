@@ -29,7 +29,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, MutableMapping
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
@@ -73,6 +73,14 @@ def _read_frame(stream: BinaryIO) -> Any:
     if payload is None:
         raise EOFError
     return pickle.loads(payload)
+
+
+def one_blas_thread(env: MutableMapping[str, str]) -> None:
+    """Set one BLAS thread in `env` unless it chooses a number (read when numpy loads BLAS).
+    BLAS threads on jointsim's small matrices only spin: one worker used 25 % more CPU and wall
+    time for the same 40 runs with 2 BLAS threads, the results bit-identical."""
+    for name in BLAS_THREADS:
+        env.setdefault(name, "1")
 
 
 # ------------------------------------------------------------------------- worker side
@@ -146,10 +154,8 @@ class WorkerPool:
         self.selector = selectors.DefaultSelector()
 
     def __enter__(self) -> WorkerPool:
-        # One BLAS thread per worker unless the user chose: the workers are the parallelism,
-        # and BLAS threads on a design's small matrices only spin (measured: one worker used
-        # 25 % more CPU time and wall time for the same 40 runs with 2 BLAS threads).
-        env = {**dict.fromkeys(BLAS_THREADS, "1"), **os.environ, "PYTHONUNBUFFERED": "1"}
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        one_blas_thread(env)  # the workers are the parallelism
         try:
             for _ in range(self.n):
                 process = subprocess.Popen(
