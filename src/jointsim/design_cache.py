@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import os
 import pickle
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from .compiled import source_digest
+from .compiled import by_name, source_digest
 from .controllers import Controller, DesignContext, build_controller
 
 
@@ -53,10 +54,20 @@ def _load(path: Path) -> Controller | None:
     return controller if isinstance(controller, Controller) else None
 
 
+class _Pickler(pickle.Pickler):
+    """Compiled functions by module and name (`compiled.by_name`): loading them is then a
+    numba cache load, not a compilation."""
+
+    def reducer_override(self, obj: object) -> object:
+        return by_name(obj) or NotImplemented
+
+
 def _store(path: Path, controller: Controller) -> None:
     """Write atomically (workers may store the same design at once)."""
     with contextlib.suppress(Exception):
-        payload = pickle.dumps(controller, protocol=pickle.HIGHEST_PROTOCOL)
+        buffer = io.BytesIO()
+        _Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(controller)
+        payload = buffer.getvalue()
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
         try:

@@ -181,6 +181,7 @@ class LiveSession:
         self.process: subprocess.Popen | None = None
         self.recorder: RunRecorder | None = None
         self.rec: rr.RecordingStream | None = None
+        self._sinks: list[Any] = []
 
     def check(self) -> None:
         """Refuse, before simulating, what would fail later: no viewer at --connect's address,
@@ -201,7 +202,7 @@ class LiveSession:
     def __enter__(self) -> LiveSession:
         import rerun as rr
 
-        from .recording import new_stream, run_blueprint
+        from .recording import new_stream
 
         if self.connect:
             url = grpc_url(self.connect)
@@ -213,7 +214,7 @@ class LiveSession:
             self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr.FileSink(str(self.rrd_path)))
         self.rec = new_stream(self.name)
-        self.rec.set_sinks(*sinks, default_blueprint=run_blueprint())
+        self._sinks = sinks
         return self
 
     def stream(self, final_target_Nm: float) -> Callable[[Bench], RunRecorder]:
@@ -223,8 +224,10 @@ class LiveSession:
         def listener_for(bench: Bench) -> RunRecorder:
             if self.rec is None:
                 raise RecordingError("the live session is not open")
-            self.rec.send_blueprint(run_blueprint(bench.drivetrain.model,
-                                                  Marks.of(bench, final_target_Nm)))
+            # The sinks open with the run's own layout: a blueprint sent later may never reach
+            # the file (rerun sends it apart from the data).
+            self.rec.set_sinks(*self._sinks, default_blueprint=run_blueprint(
+                bench.drivetrain.model, Marks.of(bench, final_target_Nm)))
             self.recorder = RunRecorder(self.rec, bench, final_target_Nm)
             return self.recorder
         return listener_for

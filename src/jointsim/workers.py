@@ -29,7 +29,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, MutableMapping
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
@@ -39,6 +39,8 @@ PREFETCH = 2
 """Tasks a worker holds at once: the one it runs and the next (so it never waits)."""
 PR_SET_PDEATHSIG = 1
 """prctl option (linux/prctl.h): the signal the kernel sends us when our parent dies."""
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Environment variables that set the BLAS libraries' thread counts."""
 _HEADER = struct.Struct("<Q")
 
 
@@ -71,6 +73,14 @@ def _read_frame(stream: BinaryIO) -> Any:
     if payload is None:
         raise EOFError
     return pickle.loads(payload)
+
+
+def one_blas_thread(env: MutableMapping[str, str]) -> None:
+    """Set one BLAS thread in `env` unless it chooses a number (read when numpy loads BLAS).
+    BLAS threads on jointsim's small matrices only spin: one worker used 25 % more CPU and wall
+    time for the same 40 runs with 2 BLAS threads, the results bit-identical."""
+    for name in BLAS_THREADS:
+        env.setdefault(name, "1")
 
 
 # ------------------------------------------------------------------------- worker side
@@ -145,6 +155,7 @@ class WorkerPool:
 
     def __enter__(self) -> WorkerPool:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        one_blas_thread(env)  # the workers are the parallelism
         try:
             for _ in range(self.n):
                 process = subprocess.Popen(

@@ -16,8 +16,6 @@ Two ways to write one:
 
 from __future__ import annotations
 
-import importlib
-import pickle
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -131,20 +129,6 @@ class ControllerKernel:
     update: Callable
     params: np.ndarray
     initial_state: np.ndarray = field(repr=False)
-
-    def __reduce__(self):
-        # Pickled by the update function's module and name: unpickling a numba dispatcher
-        # itself recompiles it from scratch (tens of seconds), the module's one is cached.
-        function = getattr(self.update, "py_func", self.update)
-        module, name = function.__module__, function.__qualname__
-        if getattr(importlib.import_module(module), name, None) is not self.update:
-            raise pickle.PicklingError(f"{module}.{name} is not a module-level kernel")
-        return (_kernel_from_name, (module, name, self.params, self.initial_state))
-
-
-def _kernel_from_name(module: str, name: str, params: np.ndarray,
-                      initial_state: np.ndarray) -> ControllerKernel:
-    return ControllerKernel(getattr(importlib.import_module(module), name), params, initial_state)
 
 
 class KernelController(Controller):
