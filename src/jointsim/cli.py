@@ -194,6 +194,22 @@ def _add_check(commands: argparse._SubParsersAction) -> None:
     check.set_defaults(handler=_command("check", "cmd_check"))
 
 
+def _add_bound(commands: argparse._SubParsersAction) -> None:
+    bound = _subparser(commands, "bound", "the physical bound on the torque error (an LP)",
+                       "The smallest max |T_m - T_ideal| any controller could reach with this "
+                       "motor and drivetrain at its voltage limit, knowing the tool's motion: a "
+                       "linear program over the held voltages (bound.py). Needs a linear "
+                       "drivetrain.")
+    bound.add_argument("scenario", nargs="?", default=None,
+                       help="scenario TOML or drivetrain MJCF (default: two_stage_hard)")
+    bound.add_argument("--joint", default=None, choices=JOINTS, help="joint law")
+    _add_set(bound)
+    bound.add_argument("--lead-ms", type=float, default=20.0,
+                       help="the window starts this long before snug, ms")
+    bound.add_argument("--out", type=Path, default=None, help="write the bound as JSON here")
+    bound.set_defaults(handler=_command("bound", "cmd_bound"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jointsim", formatter_class=_HelpFormatter, epilog=EXIT_STATUS_HELP,
@@ -204,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_viewing(commands)
     _add_evaluation(commands)
     _add_check(commands)
+    _add_bound(commands)
     return parser
 
 

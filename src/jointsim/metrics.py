@@ -31,12 +31,16 @@ def _window(t: np.ndarray, profile: SpeedProfile, names: tuple[str, ...]) -> np.
     return mask
 
 
+def r1_mask(time_s: np.ndarray, profile: SpeedProfile) -> np.ndarray:
+    """The instants of `time_s` after snug while the tool turns (standstill segments excluded)."""
+    snug = profile.segment("snug slowdown").end_s
+    turning = (time_s >= snug) & (time_s <= profile.duration_s)
+    return turning & ~_window(time_s, profile, STANDSTILL_SEGMENTS)
+
+
 def r1_window(trace: Trace, profile: SpeedProfile) -> np.ndarray:
     """Physics steps after snug while the tool turns (standstill segments excluded)."""
-    t = trace.fine["time_s"]
-    snug = profile.segment("snug slowdown").end_s
-    turning = (t >= snug) & (t <= profile.duration_s)
-    return turning & ~_window(t, profile, STANDSTILL_SEGMENTS)
+    return r1_mask(trace.fine["time_s"], profile)
 
 
 def r0_window(trace: Trace, profile: SpeedProfile) -> np.ndarray:

@@ -1,0 +1,309 @@
+"""`jointsim bound SCENARIO`: the physical bound on the torque error, as a linear program.
+
+The smallest max |T_m - T_ideal| over the R1 window (after snug, while the tool turns) that any
+controller could reach with this motor and drivetrain at its voltage limit, knowing the tool's
+whole motion in advance ("with anticipation": the true lower bound). No noise; the computation
+delay does not matter: with the future known, a sequence delayed by one period is the same set of
+sequences shifted by one period.
+
+The plant is the exact engine's: `exact.discretise` of `exact.linear_model` gives, per physics
+step h, x[k+1] = Phi x[k] + gamma v[k] + g[k] with the tool forcing g[k]. The decision variables
+are the voltage held over each control period (ZOH at the scenario's control rate, |v| <= v_max),
+the state at every control instant, and t:
+
+    min t  s.t.  -t <= T_m[k] - T_ideal[k] <= t  at every physics step k of the R1 window,
+                 x[j+1] = Phi^s x[j] + Gamma_s v[j] + F[j]  (s physics steps per period),
+
+with the states inside a period written through x[j] and v[j] (so the error is bounded at every
+physics step, as the metrics measure it). The window runs from `lead_s` before snug (rounded down
+to a control instant) to the end of the final stop; it starts in the state of exact tracking
+there: the bench turning with the tool at its constant speed, the spring giving T_ideal, the
+current and voltage that hold it. Errors before snug are not bounded (R0 is not part of it).
+Solved by HiGHS (scipy.optimize.linprog) on sparse constraints.
+
+Not done: the causal variant (a controller that does not know the kink comes).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import optimize, sparse
+
+from .drivetrain import tendon_coefficients
+from .errors import EXIT_OK, ModelError, ScenarioError
+from .exact import discretise, linear_model
+from .metrics import r1_mask
+from .screw import ideal_torque
+from .simulation import Bench
+from .tool import SpeedProfile
+
+if TYPE_CHECKING:
+    import argparse
+
+FIGURES = {
+    "window": "every physics step of the window (before snug, after it, standstills)",
+    "after_snug": "the R1 steps only (after snug, tool turning); the error before snug and at "
+                  "standstill is left free",
+}
+"""What each figure bounds: the max error over these steps."""
+METHOD = "highs"
+"""scipy's HiGHS; it picks dual simplex or interior point itself."""
+LEAD_S = 0.02
+"""Default time the window starts before snug (s)."""
+
+
+@dataclass(frozen=True)
+class TrackingProblem:
+    """A minimax tracking LP over physics steps k = 0..n-1 of a window, in a plant stepped by
+    x[k+1] = phi x[k] + gamma v + forcing[k] with v held for `substeps` steps.
+
+    The error at step k is output_row @ x[k] + offset[k] (offset: the part that does not depend on
+    x, e.g. minus the reference); it is bounded where `counted` is true. x_init: the state at k = 0
+    (a control instant); v_max_V: the voltage limit. n must be a whole number of periods."""
+
+    phi: np.ndarray
+    gamma: np.ndarray
+    forcing: np.ndarray
+    output_row: np.ndarray
+    offset: np.ndarray
+    counted: np.ndarray
+    substeps: int
+    x_init: np.ndarray
+    v_max_V: float
+
+
+@dataclass(frozen=True)
+class TrackingSolution:
+    """The LP's optimum: the smallest max |error| (the output's unit), the held voltages (V, one a
+    period), the state at every control instant, the error at every physics step of the window,
+    and the LP's size and solve time."""
+
+    max_error: float
+    voltages_V: np.ndarray
+    states: np.ndarray
+    error: np.ndarray
+    n_variables: int
+    n_constraints: int
+    solve_s: float
+
+
+def _period_maps(p: TrackingProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inside period j, x[j s + i] = Phi^i x_j + Gamma_i v_j + F[j, i] for i = 0..s: returns
+    (Phi^i, Gamma_i, F) with shapes (s+1, nx, nx), (s+1, nx), (periods, s+1, nx)."""
+    s, nx = p.substeps, len(p.phi)
+    periods = len(p.forcing) // s
+    powers, gammas = np.zeros((s + 1, nx, nx)), np.zeros((s + 1, nx))
+    powers[0] = np.eye(nx)
+    forced = np.zeros((periods, s + 1, nx))
+    by_period = p.forcing[:periods * s].reshape(periods, s, nx)
+    for i in range(s):
+        powers[i + 1] = p.phi @ powers[i]
+        gammas[i + 1] = p.phi @ gammas[i] + p.gamma
+        forced[:, i + 1] = forced[:, i] @ p.phi.T + by_period[:, i]
+    return powers, gammas, forced
+
+
+def solve_tracking(p: TrackingProblem) -> TrackingSolution:
+    """Solve the minimax LP; variables [x_0 .. x_N (nx each), v_0 .. v_{N-1}, t]."""
+    s, nx = p.substeps, len(p.phi)
+    if len(p.forcing) % s:
+        raise ValueError("the window must be a whole number of control periods")
+    periods = len(p.forcing) // s
+    powers, gammas, forced = _period_maps(p)
+    n_x, n_var = nx * (periods + 1), nx * (periods + 1) + periods + 1
+    v_col, t_col = n_x, n_var - 1
+    eq = _dynamics(periods, nx, powers[s], gammas[s], v_col, n_var)
+    eq_rhs = np.concatenate([p.x_init, forced[:, s].ravel()])
+    # error rows at the counted steps k = j s + i: C Phi^i x_j + C Gamma_i v_j + C F[j,i] + d_k
+    steps = np.flatnonzero(p.counted[:periods * s])
+    jj, ii = steps // s, steps % s
+    coef_x = np.einsum("n,inm->im", p.output_row, powers)[ii]  # (m, nx)
+    coef_v = (gammas @ p.output_row)[ii]
+    free = np.einsum("n,mn->m", p.output_row, forced[jj, ii]) + p.offset[steps]
+    m = len(steps)
+    rows = np.repeat(np.arange(m), nx + 2)
+    cols = np.column_stack([nx * jj[:, None] + np.arange(nx), v_col + jj, np.full(m, t_col)])
+    upper = np.column_stack([coef_x, coef_v, -np.ones(m)])
+    lower = np.column_stack([-coef_x, -coef_v, -np.ones(m)])
+    ub = sparse.csr_matrix((np.concatenate([upper.ravel(), lower.ravel()]),
+                            (np.concatenate([rows, rows + m]), np.tile(cols.ravel(), 2))),
+                           shape=(2 * m, n_var))
+    ub_rhs = np.concatenate([-free, free])
+    cost = np.zeros(n_var)
+    cost[t_col] = 1.0
+    bounds = np.array([(None, None)] * n_x + [(-p.v_max_V, p.v_max_V)] * periods + [(0, None)])
+    start = time.perf_counter()
+    result = optimize.linprog(cost, A_ub=ub, b_ub=ub_rhs, A_eq=eq, b_eq=eq_rhs, bounds=bounds,
+                              method=METHOD)
+    solve_s = time.perf_counter() - start
+    if result.status != 0:
+        raise ModelError(f"the bound's linear program failed: {result.message}")
+    x = result.x[:n_x].reshape(periods + 1, nx)
+    v = result.x[v_col:t_col]
+    inside = np.einsum("inm,jm->jin", powers[:s], x[:-1]) + gammas[:s] * v[:, None, None] + \
+        forced[:, :s]
+    error = inside.reshape(-1, nx) @ p.output_row + p.offset[:periods * s]
+    return TrackingSolution(max_error=float(result.x[t_col]), voltages_V=v, states=x,
+                            error=error, n_variables=n_var, n_constraints=2 * m + eq.shape[0],
+                            solve_s=solve_s)
+
+
+def _dynamics(periods: int, nx: int, phi_s: np.ndarray, gamma_s: np.ndarray, v_col: int,
+              n_var: int) -> sparse.csr_matrix:
+    """Rows of x_0 = x_init and x_{j+1} - Phi^s x_j - Gamma_s v_j = F[j]."""
+    identity = sparse.eye(nx * (periods + 1), n_var, format="csr")
+    j = np.arange(periods)
+    r = nx * (j[:, None, None] + 1) + np.arange(nx)[None, :, None]  # row of x_{j+1}
+    c = nx * j[:, None, None] + np.arange(nx)[None, None, :]  # columns of x_j
+    rows, cols = np.broadcast_arrays(r, c)
+    transition = sparse.csr_matrix((-np.broadcast_to(phi_s, rows.shape).ravel(),
+                                    (rows.ravel(), cols.ravel())), shape=(nx * (periods + 1),
+                                                                          n_var))
+    drive = sparse.csr_matrix((-np.tile(gamma_s, periods),
+                               ((nx * (j[:, None] + 1) + np.arange(nx)).ravel(),
+                                np.repeat(v_col + j, nx))), shape=(nx * (periods + 1), n_var))
+    return identity + transition + drive
+
+
+@dataclass(frozen=True)
+class BenchBound:
+    """The physical bound of a bench: which figure (FIGURES), the LP's solution and its window
+    (s, absolute times of the run), the control rate (Hz) and the voltage limit (V)."""
+
+    figure: str
+    solution: TrackingSolution
+    window_start_s: float
+    window_end_s: float
+    snug_s: float
+    control_rate_Hz: float
+    substeps: int
+    voltage_limit_V: float
+
+    def max_error_before_snug_Nm(self) -> float:
+        """The optimal sequence's max |error| before snug (Nm)."""
+        times = self.window_start_s + np.arange(len(self.solution.error)) / (
+            self.control_rate_Hz * self.substeps)
+        return float(np.abs(self.solution.error[times < self.snug_s]).max())
+
+    def summary(self) -> str:
+        """One line: the figure, the bound and the LP's size."""
+        s = self.solution
+        return (f"  with anticipation, {self.figure:10s}: max |T_m - T_ideal| >= "
+                f"{s.max_error:.3f} Nm   (its error before snug "
+                f"{self.max_error_before_snug_Nm():.3f} Nm; bounds {FIGURES[self.figure]}; "
+                f"LP {s.n_variables} variables, {s.solve_s:.1f} s)")
+
+    def as_json(self) -> dict:
+        s = self.solution
+        return {"figure": self.figure, "bounds": FIGURES[self.figure],
+                "bound_with_anticipation_Nm": s.max_error,
+                "max_error_before_snug_Nm": self.max_error_before_snug_Nm(),
+                "voltage_saturation_fraction":
+                    float(np.mean(np.abs(s.voltages_V) >= 0.999 * self.voltage_limit_V)),
+                "lp_variables": s.n_variables, "lp_constraints": s.n_constraints,
+                "lp_solve_s": s.solve_s}
+
+
+def _tracking_state(bench: Bench, A: np.ndarray, B: np.ndarray, E: np.ndarray, f0: np.ndarray,
+                    spring_bench: np.ndarray, spring_tool: float, angle: float, speed: float,
+                    torque_Nm: float) -> np.ndarray:
+    """The state in which the bench turns with the tool at `speed` and the spring gives
+    `torque_Nm`, held still in that frame: bench speeds = speed, accelerations and di/dt zero.
+    Unknowns: the bench angles, the current and the voltage."""
+    n = len(spring_bench)
+    held = np.r_[n:2 * n + 1]  # acceleration rows and di/dt
+    matrix = np.zeros((n + 2, n + 2))
+    matrix[:n + 1, :n] = A[held, :n]
+    matrix[:n + 1, n] = A[held, 2 * n]
+    matrix[:n + 1, n + 1] = B[held]
+    matrix[n + 1, :n] = spring_bench
+    rhs = np.zeros(n + 2)
+    rhs[:n + 1] = -(A[held, n:2 * n].sum(axis=1) * speed + E[held] @ [angle, speed] + f0[held])
+    rhs[n + 1] = torque_Nm - spring_tool * angle
+    q, current, _ = np.split(np.linalg.solve(matrix, rhs), [n, n + 1])
+    return np.concatenate([q, np.full(n, speed), current])
+
+
+def _counted(figure: str, times_s: np.ndarray, profile: SpeedProfile) -> np.ndarray:
+    """The physics steps whose error the figure bounds."""
+    return np.ones(len(times_s), dtype=bool) if figure == "window" else r1_mask(times_s, profile)
+
+
+def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
+                end_s: float | None = None, voltage_limit_V: float | None = None) -> BenchBound:
+    """The physical bound of `bench` (its drivetrain must be linear) over the window from
+    `lead_s` before snug to end_s (default: the end of the final stop); `figure` (FIGURES) says
+    which steps' error is bounded; voltage_limit_V: the drivetrain's unless given."""
+    train, run, profile = bench.drivetrain, bench.run, bench.profile
+    h, s = run.timestep_s, run.substeps()
+    period = h * s
+    v_max = train.parameters().voltage_limit_V if voltage_limit_V is None else voltage_limit_V
+    snug = profile.segment("snug slowdown").end_s
+    first = int(np.floor((snug - lead_s) / period + 1e-9))
+    end_s = profile.segment("final stop").end_s if end_s is None else end_s
+    last = int(np.ceil(end_s / period - 1e-9))
+    if first < 0:
+        raise ScenarioError(f"bound: the lead {lead_s:g} s reaches before the start of the run "
+                            f"(snug at {snug:g} s)")
+    model = linear_model(train)
+    exact = discretise(model, profile, h, last * s)
+    k0, k1 = first * s, last * s
+    times = np.arange(k0, k1) * h
+    angle, speed, accel = profile.sample(times)
+    ideal = ideal_torque(bench.law, bench.screw_inertia_kgm2, angle, accel)
+    coef = tendon_coefficients(train.model, train.spring_tendon)  # hinges: dof = qpos
+    k_s = train.parameters().spring_stiffness_Nm_per_rad
+    spring_bench, spring_tool = k_s * coef[model.bench_dofs], k_s * coef[train.tool_dof]
+    nx = len(model.A)
+    if abs(accel[0]) > 0 or abs(float(bench.law.slope(angle[0]))) > 0:
+        raise ScenarioError(f"bound: the window must start where the tool turns at constant "
+                            f"speed on a flat part of the joint law; at {times[0]:g} s it does "
+                            f"not (choose another lead than {lead_s:g} s)")
+    x_init = _tracking_state(bench, model.A, model.B, model.E, model.f0, spring_bench,
+                             spring_tool, angle[0], speed[0], ideal[0])
+    output = np.zeros(nx)
+    output[:len(spring_bench)] = spring_bench
+    problem = TrackingProblem(phi=exact.phi, gamma=exact.gamma, forcing=exact.forcing[k0:k1],
+                              output_row=output, offset=spring_tool * angle - ideal,
+                              counted=_counted(figure, times, profile), substeps=s,
+                              x_init=x_init,
+                              v_max_V=v_max)
+    return BenchBound(figure=figure, solution=solve_tracking(problem), window_start_s=k0 * h,
+                      window_end_s=k1 * h, snug_s=snug, control_rate_Hz=run.control_rate_Hz,
+                      substeps=s, voltage_limit_V=v_max)
+
+
+def cmd_bound(args: argparse.Namespace) -> int:
+    from .scenario import build_bench, load_scenario, run_label, shortcut_overrides
+
+    if not 0.0 < args.lead_ms <= 1000.0:
+        raise ScenarioError(f"--lead-ms {args.lead_ms:g}: must be in (0, 1000] ms")
+    scenario = load_scenario(args.scenario, shortcut_overrides(joint=args.joint) + args.overrides)
+    bench = build_bench(scenario)
+    bounds = [bench_bound(bench, figure, args.lead_ms * 1e-3) for figure in FIGURES]
+    window = bounds[0]
+    print(f"jointsim bound: {run_label(scenario)}  (drivetrain {scenario.drivetrain.name}, "
+          f"{window.control_rate_Hz / 1e3:g} kHz ZOH, |v| <= {window.voltage_limit_V:g} V, no "
+          f"noise; the delay does not matter with anticipation)")
+    print(f"  window {window.window_start_s:.4f}-{window.window_end_s:.4f} s: "
+          f"{(window.snug_s - window.window_start_s) * 1e3:.1f} ms before snug "
+          f"({window.snug_s:.4f} s) to the end of the final stop, starting in exact tracking")
+    for bound in bounds:
+        print(bound.summary())
+    print("  causal (without anticipation of the snug kink): not done")
+    if args.out is not None:
+        report = {"scenario": str(scenario.source), "window_start_s": window.window_start_s,
+                  "window_end_s": window.window_end_s, "snug_s": window.snug_s,
+                  "window_starts_in": "exact tracking at the tool's constant speed",
+                  "control_rate_Hz": window.control_rate_Hz,
+                  "voltage_limit_V": window.voltage_limit_V, "noise": False,
+                  "delay": "irrelevant with anticipation (not modelled)",
+                  "figures": [bound.as_json() for bound in bounds], "causal": "not done"}
+        args.out.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"  wrote {args.out}")
+    return EXIT_OK
