@@ -3,11 +3,15 @@ independent integration of the bench, and the bound against what a controller ac
 
 from __future__ import annotations
 
+import json
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 from jointsim.bound import TrackingProblem, bench_bound, solve_tracking
+from jointsim.cli import main
 from jointsim.drivetrain import tendon_coefficients
 from jointsim.exact import linear_model
 from jointsim.runs import run_bench
@@ -64,6 +68,31 @@ def test_first_order_plant_kinked_ramp_matches_the_analytic_bound(lead: float) -
         error.append(reference[k] - x)
         x = phi * x + b * (1 - phi) / a * solution.voltages_V[k // substeps]
     np.testing.assert_allclose(solution.error, error, atol=1e-9)
+
+
+@pytest.mark.parametrize("alternative", ["flat", "down"])
+def test_first_order_plant_causal_bound(alternative: str) -> None:
+    """Causal: a second reference shares the voltages until t_s. If it stays at 0 (no kink),
+    holding x(t_s) = E is allowed for it too (it returns inside [0, E] afterwards), so the bound
+    is the anticipating one. If it ramps down (-rho (t - t_s)), x(t_s) = x_s needs
+    E >= rho tau - rise + |x_s| q for one of the two (the lower bound above, mirrored), so
+    x_s = 0 and E is the one without lead: rho tau - (bV/a)(1 - q). Shared: the periods that
+    start before t_s (the continuous controller reacts at t_s), so the discrete optimum is the
+    continuous one as above."""
+    a, b, v_max, rho, tau, lead = 2.0, 2.0, 1.0, 3.0, 0.1, 0.2
+    h, substeps = 1e-3, 2
+    n = round((lead + tau) / h) + 2 * substeps
+    t = np.arange(n) * h
+    up = np.where(t >= lead, rho * (t - lead), 0.0)
+    other = np.zeros(n) if alternative == "flat" else -up
+    phi = np.exp(-a * h)
+    problem = TrackingProblem(phi=np.array([[phi]]), gamma=np.array([b * (1 - phi) / a]),
+                              forcing=np.zeros((n, 1)), output_row=np.array([-1.0]),
+                              offset=up, counted=t <= lead + tau + 1e-12, substeps=substeps,
+                              x_init=np.zeros(1), v_max_V=v_max, alternative_offset=other,
+                              shared_periods=round(lead / (h * substeps)))
+    expected = kinked_ramp_bound(a, b, v_max, rho, lead if alternative == "flat" else 0.0, tau)
+    assert solve_tracking(problem).max_error == pytest.approx(expected, rel=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -129,3 +158,27 @@ def test_bound_is_positive_below_lqg_and_grows_with_less_voltage(bench) -> None:
     assert 0.005 < result.solution.max_error < lqg
     lower = _short(b, voltage_limit_V=150.0)
     assert lower.solution.max_error > 1.2 * result.solution.max_error
+
+
+def test_causal_bound_is_above_the_anticipating_one(bench) -> None:
+    """Not knowing the kink comes costs: the causal bound is above the anticipating one, and
+    with the one-sample delay above the one without."""
+    _, b = bench
+    anticipating = _short(b).solution.max_error
+    causal = _short(b, figure="causal").solution.max_error
+    assert causal > 2.0 * anticipating
+    prompt = replace(b, run=replace(b.run, delay_samples=0))
+    assert _short(prompt, figure="causal").solution.max_error < causal
+
+
+def test_cli_bound_writes_json_and_refuses_bad_input(tmp_path, capsys) -> None:
+    out = tmp_path / "bound.json"
+    assert main(["bound", "--set", "run.control_rate_Hz=2000", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert sum("max |T_m - T_ideal| >=" in line for line in lines) == 3
+    report = json.loads(out.read_text())
+    assert [f["figure"] for f in report["figures"]] == ["window", "after_snug", "causal"]
+    assert report["figures"][0]["bound_Nm"] <= report["figures"][2]["bound_Nm"]
+    assert main(["bound", "--lead-ms", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--lead-ms" in err[0]

@@ -4,7 +4,12 @@ The smallest max |T_m - T_ideal| over the R1 window (after snug, while the tool 
 controller could reach with this motor and drivetrain at its voltage limit, knowing the tool's
 whole motion in advance ("with anticipation": the true lower bound). No noise; the computation
 delay does not matter: with the future known, a sequence delayed by one period is the same set of
-sequences shifted by one period.
+sequences shifted by one period. Three figures (FIGURES): the max error over every step of the
+window; over the R1 steps only (the error before snug left free, which an anticipating
+controller exploits); and a causal one, "without anticipation": a controller that cannot tell
+before snug whether the kink comes must give the same voltages until snug (delay 0: the first
+control instant after snug is the first that can react) to the real reference and to one whose
+law stays at T(snug), and the max error is over both.
 
 The plant is the exact engine's: `exact.discretise` of `exact.linear_model` gives, per physics
 step h, x[k+1] = Phi x[k] + gamma v[k] + g[k] with the tool forcing g[k]. The decision variables
@@ -20,8 +25,6 @@ to a control instant) to the end of the final stop; it starts in the state of ex
 there: the bench turning with the tool at its constant speed, the spring giving T_ideal, the
 current and voltage that hold it. Errors before snug are not bounded (R0 is not part of it).
 Solved by HiGHS (scipy.optimize.linprog) on sparse constraints.
-
-Not done: the causal variant (a controller that does not know the kink comes).
 """
 
 from __future__ import annotations
@@ -49,10 +52,16 @@ FIGURES = {
     "window": "every physics step of the window (before snug, after it, standstills)",
     "after_snug": "the R1 steps only (after snug, tool turning); the error before snug and at "
                   "standstill is left free",
+    "causal": "every step of the window, for a controller that cannot tell before snug whether "
+              "the kink comes: the same voltages until snug for the real law and for one that "
+              "stays at T(snug)",
 }
 """What each figure bounds: the max error over these steps."""
 METHOD = "highs"
 """scipy's HiGHS; it picks dual simplex or interior point itself."""
+CAUSAL_UNTIL = "first stop"
+"""The CLI's causal figure ends with this segment: its LP has two references and costs more, and
+the snug kink is where the bound binds; a shorter window only lowers the bound."""
 LEAD_S = 0.02
 """Default time the window starts before snug (s)."""
 
@@ -64,7 +73,11 @@ class TrackingProblem:
 
     The error at step k is output_row @ x[k] + offset[k] (offset: the part that does not depend on
     x, e.g. minus the reference); it is bounded where `counted` is true. x_init: the state at k = 0
-    (a control instant); v_max_V: the voltage limit. n must be a whole number of periods."""
+    (a control instant); v_max_V: the voltage limit. n must be a whole number of periods.
+
+    alternative_offset: a second reference a causal controller cannot tell from the first during
+    the first `shared_periods` periods; the LP then gives both the same voltages there and bounds
+    the max error over both (the solution's trajectory is the first's)."""
 
     phi: np.ndarray
     gamma: np.ndarray
@@ -75,6 +88,8 @@ class TrackingProblem:
     substeps: int
     x_init: np.ndarray
     v_max_V: float
+    alternative_offset: np.ndarray | None = None
+    shared_periods: int = 0
 
 
 @dataclass(frozen=True)
@@ -108,49 +123,77 @@ def _period_maps(p: TrackingProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return powers, gammas, forced
 
 
-def solve_tracking(p: TrackingProblem) -> TrackingSolution:
-    """Solve the minimax LP; variables [x_0 .. x_N (nx each), v_0 .. v_{N-1}, t]."""
+def _scenario_rows(p: TrackingProblem, offset: np.ndarray, maps: tuple) -> tuple:
+    """One reference's rows over its variables [x_0 .. x_N (nx each), v_0 .. v_{N-1}]: the
+    dynamics (x_0 = x_init, x_{j+1} - Phi^s x_j - Gamma_s v_j = F[j, s]) and the error
+    e_k = C Phi^i x_j + C Gamma_i v_j + C F[j, i] + d_k at the counted steps k = j s + i, as
+    e_k <= t and -e_k <= t with t's column left out (its coefficient is -1 in every row)."""
+    powers, gammas, forced = maps
     s, nx = p.substeps, len(p.phi)
-    if len(p.forcing) % s:
-        raise ValueError("the window must be a whole number of control periods")
-    periods = len(p.forcing) // s
-    powers, gammas, forced = _period_maps(p)
-    n_x, n_var = nx * (periods + 1), nx * (periods + 1) + periods + 1
-    v_col, t_col = n_x, n_var - 1
-    eq = _dynamics(periods, nx, powers[s], gammas[s], v_col, n_var)
+    periods = len(forced)
+    n_x = nx * (periods + 1)
+    eq = _dynamics(periods, nx, powers[s], gammas[s], n_x, n_x + periods)
     eq_rhs = np.concatenate([p.x_init, forced[:, s].ravel()])
-    # error rows at the counted steps k = j s + i: C Phi^i x_j + C Gamma_i v_j + C F[j,i] + d_k
     steps = np.flatnonzero(p.counted[:periods * s])
     jj, ii = steps // s, steps % s
     coef_x = np.einsum("n,inm->im", p.output_row, powers)[ii]  # (m, nx)
     coef_v = (gammas @ p.output_row)[ii]
-    free = np.einsum("n,mn->m", p.output_row, forced[jj, ii]) + p.offset[steps]
+    free = np.einsum("n,mn->m", p.output_row, forced[jj, ii]) + offset[steps]
     m = len(steps)
-    rows = np.repeat(np.arange(m), nx + 2)
-    cols = np.column_stack([nx * jj[:, None] + np.arange(nx), v_col + jj, np.full(m, t_col)])
-    upper = np.column_stack([coef_x, coef_v, -np.ones(m)])
-    lower = np.column_stack([-coef_x, -coef_v, -np.ones(m)])
-    ub = sparse.csr_matrix((np.concatenate([upper.ravel(), lower.ravel()]),
-                            (np.concatenate([rows, rows + m]), np.tile(cols.ravel(), 2))),
-                           shape=(2 * m, n_var))
-    ub_rhs = np.concatenate([-free, free])
+    rows = np.repeat(np.arange(m), nx + 1)
+    cols = np.column_stack([nx * jj[:, None] + np.arange(nx), n_x + jj]).ravel()
+    values = np.column_stack([coef_x, coef_v]).ravel()
+    ub = sparse.csr_matrix((np.concatenate([values, -values]),
+                            (np.concatenate([rows, rows + m]), np.tile(cols, 2))),
+                           shape=(2 * m, n_x + periods))
+    return eq, eq_rhs, ub, np.concatenate([-free, free])
+
+
+def solve_tracking(p: TrackingProblem) -> TrackingSolution:
+    """Solve the minimax LP: one block of variables [x_0 .. x_N, v_0 .. v_{N-1}] per reference
+    (the alternative's, if any, after the first's; its first shared_periods voltages equal to the
+    first's), then t."""
+    s, nx = p.substeps, len(p.phi)
+    if len(p.forcing) % s:
+        raise ValueError("the window must be a whole number of control periods")
+    periods = len(p.forcing) // s
+    maps = _period_maps(p)
+    offsets = [p.offset] if p.alternative_offset is None else [p.offset, p.alternative_offset]
+    blocks = [_scenario_rows(p, offset, maps) for offset in offsets]
+    n_x, n_block = nx * (periods + 1), nx * (periods + 1) + periods
+    n_var = len(blocks) * n_block + 1
+    eq = sparse.block_diag([block[0] for block in blocks], format="csr")
+    eq_rhs = np.concatenate([block[1] for block in blocks])
+    if len(blocks) == 2 and p.shared_periods:
+        shared = np.arange(p.shared_periods)
+        same = sparse.csr_matrix((np.r_[np.ones(len(shared)), -np.ones(len(shared))],
+                                  (np.tile(shared, 2), np.r_[n_x + shared,
+                                                             n_block + n_x + shared])),
+                                 shape=(len(shared), n_var - 1))
+        eq, eq_rhs = sparse.vstack([eq, same]), np.r_[eq_rhs, np.zeros(len(shared))]
+    eq = sparse.hstack([eq, sparse.csr_matrix((eq.shape[0], 1))], format="csr")
+    ub = sparse.block_diag([block[2] for block in blocks], format="csr")
+    ub = sparse.hstack([ub, -np.ones((ub.shape[0], 1))], format="csr")
+    ub_rhs = np.concatenate([block[3] for block in blocks])
     cost = np.zeros(n_var)
-    cost[t_col] = 1.0
-    bounds = np.array([(None, None)] * n_x + [(-p.v_max_V, p.v_max_V)] * periods + [(0, None)])
+    cost[-1] = 1.0
+    block_bounds = [(None, None)] * n_x + [(-p.v_max_V, p.v_max_V)] * periods
+    bounds = np.array(block_bounds * len(blocks) + [(0, None)])
     start = time.perf_counter()
     result = optimize.linprog(cost, A_ub=ub, b_ub=ub_rhs, A_eq=eq, b_eq=eq_rhs, bounds=bounds,
                               method=METHOD)
     solve_s = time.perf_counter() - start
     if result.status != 0:
         raise ModelError(f"the bound's linear program failed: {result.message}")
+    powers, gammas, forced = maps
     x = result.x[:n_x].reshape(periods + 1, nx)
-    v = result.x[v_col:t_col]
+    v = result.x[n_x:n_block]
     inside = np.einsum("inm,jm->jin", powers[:s], x[:-1]) + gammas[:s] * v[:, None, None] + \
         forced[:, :s]
     error = inside.reshape(-1, nx) @ p.output_row + p.offset[:periods * s]
-    return TrackingSolution(max_error=float(result.x[t_col]), voltages_V=v, states=x,
-                            error=error, n_variables=n_var, n_constraints=2 * m + eq.shape[0],
-                            solve_s=solve_s)
+    return TrackingSolution(max_error=float(result.x[-1]), voltages_V=v, states=x,
+                            error=error, n_variables=n_var,
+                            n_constraints=ub.shape[0] + eq.shape[0], solve_s=solve_s)
 
 
 def _dynamics(periods: int, nx: int, phi_s: np.ndarray, gamma_s: np.ndarray, v_col: int,
@@ -193,15 +236,19 @@ class BenchBound:
     def summary(self) -> str:
         """One line: the figure, the bound and the LP's size."""
         s = self.solution
-        return (f"  with anticipation, {self.figure:10s}: max |T_m - T_ideal| >= "
-                f"{s.max_error:.3f} Nm   (its error before snug "
+        knows = "without anticipation" if self.figure == "causal" else "with anticipation"
+        return (f"  {knows:20s} {self.figure:10s}: max |T_m - T_ideal| >= "
+                f"{s.max_error:.3f} Nm over {self.window_start_s:.4f}-{self.window_end_s:.4f} s"
+                f"   (its error before snug "
                 f"{self.max_error_before_snug_Nm():.3f} Nm; bounds {FIGURES[self.figure]}; "
                 f"LP {s.n_variables} variables, {s.solve_s:.1f} s)")
 
     def as_json(self) -> dict:
         s = self.solution
         return {"figure": self.figure, "bounds": FIGURES[self.figure],
-                "bound_with_anticipation_Nm": s.max_error,
+                "window_start_s": self.window_start_s, "window_end_s": self.window_end_s,
+                "bound_Nm": s.max_error,
+                "anticipation": self.figure != "causal",
                 "max_error_before_snug_Nm": self.max_error_before_snug_Nm(),
                 "voltage_saturation_fraction":
                     float(np.mean(np.abs(s.voltages_V) >= 0.999 * self.voltage_limit_V)),
@@ -231,7 +278,13 @@ def _tracking_state(bench: Bench, A: np.ndarray, B: np.ndarray, E: np.ndarray, f
 
 def _counted(figure: str, times_s: np.ndarray, profile: SpeedProfile) -> np.ndarray:
     """The physics steps whose error the figure bounds."""
-    return np.ones(len(times_s), dtype=bool) if figure == "window" else r1_mask(times_s, profile)
+    return r1_mask(times_s, profile) if figure == "after_snug" else np.ones(len(times_s), bool)
+
+
+def _shared_periods(instants_s: np.ndarray, snug_s: float, delay_s: float) -> int:
+    """Periods whose voltage is computed from what is known at or before snug: the one starting
+    at t_j is computed at t_j - delay."""
+    return int(np.sum(instants_s - delay_s <= snug_s + 1e-12))
 
 
 def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
@@ -266,13 +319,18 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
                             f"not (choose another lead than {lead_s:g} s)")
     x_init = _tracking_state(bench, model.A, model.B, model.E, model.f0, spring_bench,
                              spring_tool, angle[0], speed[0], ideal[0])
+    flat = ideal_torque(bench.law, bench.screw_inertia_kgm2,
+                        np.minimum(angle, bench.law.snug_angle_rad), accel)
     output = np.zeros(nx)
     output[:len(spring_bench)] = spring_bench
     problem = TrackingProblem(phi=exact.phi, gamma=exact.gamma, forcing=exact.forcing[k0:k1],
                               output_row=output, offset=spring_tool * angle - ideal,
                               counted=_counted(figure, times, profile), substeps=s,
-                              x_init=x_init,
-                              v_max_V=v_max)
+                              x_init=x_init, v_max_V=v_max,
+                              alternative_offset=spring_tool * angle - flat
+                              if figure == "causal" else None,
+                              shared_periods=_shared_periods(times[::s], snug,
+                                                             run.delay_samples * period))
     return BenchBound(figure=figure, solution=solve_tracking(problem), window_start_s=k0 * h,
                       window_end_s=k1 * h, snug_s=snug, control_rate_Hz=run.control_rate_Hz,
                       substeps=s, voltage_limit_V=v_max)
@@ -285,25 +343,29 @@ def cmd_bound(args: argparse.Namespace) -> int:
         raise ScenarioError(f"--lead-ms {args.lead_ms:g}: must be in (0, 1000] ms")
     scenario = load_scenario(args.scenario, shortcut_overrides(joint=args.joint) + args.overrides)
     bench = build_bench(scenario)
-    bounds = [bench_bound(bench, figure, args.lead_ms * 1e-3) for figure in FIGURES]
+    lead, causal_end = args.lead_ms * 1e-3, bench.profile.segment(CAUSAL_UNTIL).end_s
+    bounds = [bench_bound(bench, figure, lead, causal_end if figure == "causal" else None)
+              for figure in FIGURES]
     window = bounds[0]
     print(f"jointsim bound: {run_label(scenario)}  (drivetrain {scenario.drivetrain.name}, "
           f"{window.control_rate_Hz / 1e3:g} kHz ZOH, |v| <= {window.voltage_limit_V:g} V, no "
-          f"noise; the delay does not matter with anticipation)")
+          f"noise; the delay does not matter with anticipation, the causal figure has the "
+          f"scenario's, {bench.run.delay_samples} sample)")
     print(f"  window {window.window_start_s:.4f}-{window.window_end_s:.4f} s: "
           f"{(window.snug_s - window.window_start_s) * 1e3:.1f} ms before snug "
-          f"({window.snug_s:.4f} s) to the end of the final stop, starting in exact tracking")
+          f"({window.snug_s:.4f} s) to the end of the final stop (causal: of the {CAUSAL_UNTIL}, "
+          f"a lower bound of the whole window's), starting in exact tracking")
     for bound in bounds:
         print(bound.summary())
-    print("  causal (without anticipation of the snug kink): not done")
     if args.out is not None:
         report = {"scenario": str(scenario.source), "window_start_s": window.window_start_s,
                   "window_end_s": window.window_end_s, "snug_s": window.snug_s,
                   "window_starts_in": "exact tracking at the tool's constant speed",
                   "control_rate_Hz": window.control_rate_Hz,
                   "voltage_limit_V": window.voltage_limit_V, "noise": False,
-                  "delay": "irrelevant with anticipation (not modelled)",
-                  "figures": [bound.as_json() for bound in bounds], "causal": "not done"}
+                  "delay": "irrelevant with anticipation; the causal figure has the scenario's",
+                  "delay_samples": bench.run.delay_samples,
+                  "figures": [bound.as_json() for bound in bounds]}
         args.out.write_text(json.dumps(report, indent=2) + "\n")
         print(f"  wrote {args.out}")
     return EXIT_OK
