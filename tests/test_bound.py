@@ -175,10 +175,10 @@ def test_cli_bound_writes_json_and_refuses_bad_input(tmp_path, capsys) -> None:
     out = tmp_path / "bound.json"
     assert main(["bound", "--set", "run.control_rate_Hz=2000", "--out", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert sum("max |T_m - T_ideal| >=" in line for line in lines) == 3
+    assert sum("max |T_m - T_ideal| >=" in line for line in lines) == 2
     report = json.loads(out.read_text())
-    assert [f["figure"] for f in report["figures"]] == ["window", "after_snug", "causal"]
-    assert report["figures"][0]["bound_Nm"] <= report["figures"][2]["bound_Nm"]
+    assert [f["figure"] for f in report["figures"]] == ["window", "causal"]
+    assert report["figures"][0]["bound_Nm"] <= report["figures"][1]["bound_Nm"]
     assert main(["bound", "--lead-ms", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--lead-ms" in err[0]

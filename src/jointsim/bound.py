@@ -4,9 +4,10 @@ The smallest max |T_m - T_ideal| over the R1 window (after snug, while the tool 
 controller could reach with this motor and drivetrain at its voltage limit, knowing the tool's
 whole motion in advance ("with anticipation": the true lower bound). No noise; the computation
 delay does not matter: with the future known, a sequence delayed by one period is the same set of
-sequences shifted by one period. Three figures (FIGURES): the max error over every step of the
-window; over the R1 steps only (the error before snug left free, which an anticipating
-controller exploits); and a causal one, "without anticipation": a controller that cannot tell
+sequences shifted by one period. Two figures (FIGURES): the max error over every step of the
+window (the error before snug counts too: left free, an anticipating controller would buy a
+near-zero R1 error with hundreds of Nm before snug); and a causal one, "without anticipation":
+a controller that cannot tell
 before snug whether the kink comes must give the same voltages until snug (delay 0: the first
 control instant after snug is the first that can react) to the real reference and to one whose
 law stays at T(snug), and the max error is over both.
@@ -40,18 +41,14 @@ from scipy import optimize, sparse
 from .drivetrain import tendon_coefficients
 from .errors import EXIT_OK, ModelError, ScenarioError
 from .exact import discretise, linear_model
-from .metrics import r1_mask
 from .screw import ideal_torque
 from .simulation import Bench
-from .tool import SpeedProfile
 
 if TYPE_CHECKING:
     import argparse
 
 FIGURES = {
     "window": "every physics step of the window (before snug, after it, standstills)",
-    "after_snug": "the R1 steps only (after snug, tool turning); the error before snug and at "
-                  "standstill is left free",
     "causal": "every step of the window, for a controller that cannot tell before snug whether "
               "the kink comes: the same voltages until snug for the real law and for one that "
               "stays at T(snug)",
@@ -276,11 +273,6 @@ def _tracking_state(bench: Bench, A: np.ndarray, B: np.ndarray, E: np.ndarray, f
     return np.concatenate([q, np.full(n, speed), current])
 
 
-def _counted(figure: str, times_s: np.ndarray, profile: SpeedProfile) -> np.ndarray:
-    """The physics steps whose error the figure bounds."""
-    return r1_mask(times_s, profile) if figure == "after_snug" else np.ones(len(times_s), bool)
-
-
 def _shared_periods(instants_s: np.ndarray, snug_s: float, delay_s: float) -> int:
     """Periods whose voltage is computed from what is known at or before snug: the one starting
     at t_j is computed at t_j - delay."""
@@ -325,7 +317,7 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
     output[:len(spring_bench)] = spring_bench
     problem = TrackingProblem(phi=exact.phi, gamma=exact.gamma, forcing=exact.forcing[k0:k1],
                               output_row=output, offset=spring_tool * angle - ideal,
-                              counted=_counted(figure, times, profile), substeps=s,
+                              counted=np.ones(len(times), bool), substeps=s,
                               x_init=x_init, v_max_V=v_max,
                               alternative_offset=spring_tool * angle - flat
                               if figure == "causal" else None,
