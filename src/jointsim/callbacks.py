@@ -16,7 +16,7 @@ import numpy as np
 
 from . import mjlayout
 from .circuit import ArmatureCircuit, current_rate
-from .compiled import double_at, int_at, jit, numba, pointer_at
+from .compiled import caching, double_at, int_at, jit, numba, pointer_at
 from .drivetrain import dof_inertia
 from .screw import JointLaw
 from .tool import SpeedProfile
@@ -113,7 +113,8 @@ def _compiled_act_dyn(actuator: int, ctrl: int, act: int, velocity: int, actadr:
                             double_at(pointer_at(m + ctrlrange) + 16 * i + 8))
 
     signature = numba.types.float64(numba.types.intp, numba.types.intp, numba.types.int32)
-    return numba.cfunc(signature, cache=True)(act_dyn).ctypes
+    with caching():
+        return numba.cfunc(signature, cache=True)(act_dyn).ctypes
 
 
 TOOL_ARMATURE_KGM2 = 1.0e3

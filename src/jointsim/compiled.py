@@ -6,7 +6,8 @@ jointsim's source (`cache_folder`): numba checks only a function's own file, and
 function keeps the values of the constants it reads from other modules (a form size, an
 offset), so code changed anywhere must never load a cache compiled before the change. The folder
 is `__pycache__/numba-<digest>` inside the installed package, or `jointsim/numba-<digest>` in
-the user's cache folder when the package is read-only; never the working directory.
+the user's cache folder when the package is read-only; never the working directory. It is set
+only while jointsim makes its own functions (`caching`): other numba code keeps its cache.
 
 With numba missing, or `NUMBA_DISABLE_JIT=1`, the same functions run as Python, and
 `ENABLED` is False: callers then take the plain-Python route (same arithmetic, same order).
@@ -71,8 +72,22 @@ def cache_folder() -> Path:
     return Path(tempfile.gettempdir()) / "jointsim" / name
 
 
-if ENABLED:
-    numba.config.CACHE_DIR = str(cache_folder())
+@contextlib.contextmanager
+def caching() -> Iterator[None]:
+    """numba's cache folder set to `cache_folder()` while a function is made with `cache=True`
+    (numba chooses a function's cache location then), and restored afterwards, so that other
+    numba code in the process keeps its own."""
+    previous = numba.config.CACHE_DIR
+    numba.config.CACHE_DIR = _cache_folder_once()
+    try:
+        yield
+    finally:
+        numba.config.CACHE_DIR = previous
+
+
+@functools.cache
+def _cache_folder_once() -> str:
+    return str(cache_folder())
 
 
 _PYTHON_SOURCES: set[Callable] = set()
@@ -90,7 +105,8 @@ def jit(signature=None) -> Callable:
         _PYTHON_SOURCES.add(fn)
         if numba is None:
             return fn
-        dispatcher = numba.njit(cache=True)(fn)
+        with caching():
+            dispatcher = numba.njit(cache=True)(fn)
         if signature is not None:
             _SIGNATURES[dispatcher] = signature
         return dispatcher
