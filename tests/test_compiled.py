@@ -284,6 +284,7 @@ def test_the_compile_cache_is_keyed_by_all_of_the_source(tmp_path, monkeypatch):
     (package / "screw.py").write_text("LAW_FORM_SIZE = 4\n")
     (package / "controllers" / "lqg.py").write_text("from ..screw import LAW_FORM_SIZE\n")
     monkeypatch.setattr(compiled, "PACKAGE_DIR", package)
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     compiled.source_digest.cache_clear()
     try:
         first = compiled.cache_folder()
@@ -295,3 +296,10 @@ def test_the_compile_cache_is_keyed_by_all_of_the_source(tmp_path, monkeypatch):
         compiled.source_digest.cache_clear()
     assert first != second and second.parent == package / "__pycache__"
     assert not first.exists()
+
+
+def test_a_chosen_numba_cache_dir_holds_the_compile_cache(tmp_path, monkeypatch):
+    """NUMBA_CACHE_DIR (e.g. an empty folder, to measure a cold compilation) is where the
+    source's cache folder goes."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "chosen"))
+    assert compiled.cache_folder().parent == tmp_path / "chosen"

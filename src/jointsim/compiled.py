@@ -6,7 +6,8 @@ jointsim's source (`cache_folder`): numba checks only a function's own file, and
 function keeps the values of the constants it reads from other modules (a form size, an
 offset), so code changed anywhere must never load a cache compiled before the change. The folder
 is `__pycache__/numba-<digest>` inside the installed package, or `jointsim/numba-<digest>` in
-the user's cache folder when the package is read-only; never the working directory. It is set
+the user's cache folder when the package is read-only, or below `NUMBA_CACHE_DIR` when that is
+set; never the working directory. It is set
 only while jointsim makes its own functions (`caching`): other numba code keeps its cache.
 
 With numba missing, or `NUMBA_DISABLE_JIT=1`, the same functions run as Python, and
@@ -56,12 +57,20 @@ def source_digest() -> str:
     return digest.hexdigest()
 
 
+def user_cache_folder() -> Path:
+    """jointsim's folder in the user's cache ($XDG_CACHE_HOME, default ~/.cache)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jointsim"
+
+
 def cache_folder() -> Path:
     """Where numba keeps what it compiled from this source (see the module docstring); the
     folders of other sources beside it are removed."""
     name = f"numba-{source_digest()[:16]}"
-    for root in (PACKAGE_DIR / "__pycache__",
-                 Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "jointsim"):
+    chosen = os.environ.get("NUMBA_CACHE_DIR")
+    roots = (Path(chosen),) if chosen else (
+        PACKAGE_DIR / "__pycache__",
+        user_cache_folder())
+    for root in roots:
         with contextlib.suppress(OSError):
             root.mkdir(parents=True, exist_ok=True)
             if os.access(root, os.W_OK):

@@ -23,7 +23,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from .compiled import by_name, source_digest
+from .compiled import by_name, source_digest, user_cache_folder
 from .controllers import Controller, DesignContext, build_controller
 
 
@@ -32,8 +32,7 @@ def cache_dir() -> Path | None:
     chosen = os.environ.get("JOINTSIM_CACHE_DIR")
     if chosen is not None:
         return None if chosen.strip().lower() in ("", "off", "0", "none") else Path(chosen)
-    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(root) / "jointsim" / "designs"
+    return user_cache_folder() / "designs"
 
 
 def design_key(name: str, params: Any, context: DesignContext) -> str | None:

@@ -153,7 +153,7 @@ def write_run(result: RunResult, out_dir: Path, rrd: bool = True) -> list[Path]:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"{out_dir}: cannot create the run folder: {exc.strerror}") from None
-    paths = [out_dir / "scenario.toml", out_dir / "trace.csv", out_dir / "metrics.json"]
+    paths = [out_dir / name for name in RUN_FILES[:3]]  # scenario, trace, metrics
     paths[0].write_text(resolved_toml(result.scenario))
     result.trace.write_csv(paths[1])
     write_metrics(paths[2], result.metrics)
