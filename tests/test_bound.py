@@ -16,6 +16,7 @@ from jointsim.io.runs import run_bench
 from jointsim.io.scenario import build_bench, load_scenario
 from jointsim.joints.laws import ideal_torque
 from jointsim.physics.drivetrain import tendon_coefficients
+from jointsim.physics.sensors import SensorModel
 from jointsim.studies.bound import TrackingProblem, bench_bound, solve_tracking
 
 
@@ -175,10 +176,144 @@ def test_cli_bound_writes_json_and_refuses_bad_input(tmp_path, capsys) -> None:
     out = tmp_path / "bound.json"
     assert main(["bound", "--set", "run.control_rate_Hz=2000", "--out", str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert sum("max |T_m - T_ideal| >=" in line for line in lines) == 2
+    assert sum("max |T_m - T_ideal| >=" in line for line in lines) == 3
     report = json.loads(out.read_text())
-    assert [f["figure"] for f in report["figures"]] == ["window", "causal"]
+    assert [f["figure"] for f in report["figures"]] == ["window", "causal", "unknown_tool"]
     assert report["figures"][0]["bound_Nm"] <= report["figures"][1]["bound_Nm"]
     assert main(["bound", "--lead-ms", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--lead-ms" in err[0]
+
+
+def test_alternative_given_as_forcing_is_the_same_problem() -> None:
+    """The causal 'down' case again, with the alternative's reference moved into its forcing:
+    x~ = x - r obeys x~[k+1] = phi x~[k] + gamma v + (phi r[k] - r[k+1]) exactly, and its error
+    is -x~; the LP must give the hand-derived bound. Counting the alternative's error only while
+    the voltages are shared leaves the first reference alone: the bound with anticipation."""
+    a, b, v_max, rho, tau, lead = 2.0, 2.0, 1.0, 3.0, 0.1, 0.2
+    h, substeps = 1e-3, 2
+    n = round((lead + tau) / h) + 2 * substeps
+    t = np.arange(n + 1) * h
+    up = np.where(t >= lead, rho * (t - lead), 0.0)
+    down = -up
+    phi = np.exp(-a * h)
+    counted = t[:n] <= lead + tau + 1e-12
+    common = dict(phi=np.array([[phi]]), gamma=np.array([b * (1 - phi) / a]),
+                  forcing=np.zeros((n, 1)), output_row=np.array([-1.0]), offset=up[:n],
+                  counted=counted, substeps=substeps, x_init=np.zeros(1), v_max_V=v_max,
+                  alternative_offset=np.zeros(n),
+                  alternative_forcing=(phi * down[:n] - down[1:])[:, None],
+                  shared_periods=round(lead / (h * substeps)))
+    moved = solve_tracking(TrackingProblem(**common, alternative_counted=counted))
+    assert moved.max_error == pytest.approx(kinked_ramp_bound(a, b, v_max, rho, 0.0, tau),
+                                            rel=1e-6)
+    early = solve_tracking(TrackingProblem(**common, alternative_counted=t[:n] < lead - 1e-12))
+    assert early.max_error == pytest.approx(kinked_ramp_bound(a, b, v_max, rho, lead, tau),
+                                            rel=1e-6)
+
+
+def test_later_jump_is_the_profile_until_its_jump_and_continuous() -> None:
+    """The alternative motion: the same as the profile until the jump, the segment that ends
+    there prolonged at its own acceleration, speed continuous at every boundary."""
+    from jointsim.studies.bound import LATER_BY_S, later_jump, tool_jumps
+
+    scenario = load_scenario(None, [])
+    profile = build_bench(scenario).profile
+    jumps = tool_jumps(profile, 0.0, profile.duration_s)
+    assert [j.segment for _, j in jumps][:3] == ["rundown", "snug slowdown", "first stage"]
+    for index, jump in jumps:
+        later = later_jump(profile, index, LATER_BY_S)
+        before = np.linspace(0.0, jump.time_s, 200, endpoint=False)
+        for ours, theirs in zip(profile.sample(before), later.sample(before), strict=True):
+            np.testing.assert_allclose(theirs, ours, rtol=0, atol=1e-12)
+        ended = profile.segments[index]
+        _, speed, accel = later.sample(np.array([jump.time_s + 0.5 * LATER_BY_S]))
+        assert accel[0] == pytest.approx(ended.accel_rad_s2, rel=1e-12)
+        assert speed[0] == pytest.approx(ended.end_speed_rad_s + 0.5 * LATER_BY_S
+                                         * ended.accel_rad_s2, rel=1e-12)
+        for left, right in zip(later.segments[:-1], later.segments[1:], strict=True):
+            assert right.start_speed_rad_s == pytest.approx(left.end_speed_rad_s, abs=1e-12)
+
+
+def _difference_distance(b, first, second, start_s, times, sigma):
+    """The measurements' Mahalanobis distance of two tool motions under the same voltages, by
+    solve_ivp on the continuous difference system d(dx)/dt = A dx + E [d theta_t, d w_t]
+    (zero voltage difference, dx = 0 at the window's start)."""
+    model = linear_model(b.drivetrain)
+    train = b.drivetrain
+    dofs = list(model.bench_dofs)
+    coef = tendon_coefficients(train.model, train.transducer_tendon) * \
+        train.transducer_stiffness_Nm_per_rad
+
+    def tool(t):
+        a1, w1, _ = first.sample(np.array([t]))
+        a2, w2, _ = second.sample(np.array([t]))
+        return np.array([a1[0] - a2[0], w1[0] - w2[0]])
+
+    def rhs(t, dx):
+        return model.A @ dx + model.E @ tool(t)
+
+    sol = solve_ivp(rhs, (start_s, times[-1]), np.zeros(len(model.A)), t_eval=times,
+                    rtol=1e-11, atol=1e-14, method="DOP853", max_step=2e-5)
+    current = sol.y[-1]
+    angle = sol.y[dofs.index(train.rotor_dof)]
+    torque = coef[dofs] @ sol.y[:len(dofs)] + coef[train.tool_dof] * np.array(
+        [tool(t)[0] for t in times])
+    seen = np.vstack([current, angle, torque]) / np.asarray(sigma)[:, None]
+    return np.sqrt(np.cumsum(np.sum(seen**2, axis=0)))
+
+
+def test_told_apart_matches_an_independent_integration(bench) -> None:
+    """When the sensors tell a jump of the tool's acceleration from its later alternative: the
+    first control instant at which the Mahalanobis distance of the measurement sequences,
+    integrated independently, reaches DETECTION_SIGMA; without noise, the first instant after
+    the jump."""
+    from jointsim.studies import bound as B
+
+    scenario, quiet = bench
+    b = replace(quiet, sensors=build_bench(load_scenario(None, [
+        "run.control_rate_Hz=10000", "run.engine=exact"])).sensors)
+    end = b.profile.segment(B.CAUSAL_UNTIL).end_s
+    window = B._window(b, B.LEAD_S, end, None)
+    forcing, _, angle = window.reference(b.profile)
+    settings = b.sensors.settings
+    sigma = (settings.current_noise_A, settings.angle_noise_rad, settings.torque_noise_Nm)
+    period = 1.0 / b.run.control_rate_Hz
+    instants = window.times[::window.substeps]
+    for index, jump in B.tool_jumps(b.profile, instants[0], end - 2e-3):
+        later = B.later_jump(b.profile, index, B.LATER_BY_S)
+        forcing_b, _, angle_b = window.reference(later)
+        told = B.told_apart_at(window, (forcing, angle), (forcing_b, angle_b))
+        distance = _difference_distance(b, b.profile, later, instants[0], instants, sigma)
+        expected = instants[np.argmax(distance >= B.DETECTION_SIGMA)]
+        assert told == pytest.approx(expected, abs=1e-9), jump
+        assert 1e-4 < told - jump.time_s < 1e-3  # a few samples: the noise hides the start
+        quiet_window = B._window(quiet, B.LEAD_S, end, None)
+        first_after = instants[instants > jump.time_s + 1e-12][0]
+        assert B.told_apart_at(quiet_window, (forcing, angle), (forcing_b, angle_b)) == \
+            pytest.approx(first_after, abs=1e-9)
+    assert period == pytest.approx(instants[1] - instants[0])
+
+
+def test_unknown_tool_figure_is_above_anticipation_and_grows_with_the_noise(bench) -> None:
+    """Not knowing the tool costs: the figure is above the anticipating bound over the same
+    steps; more sensor noise (later detection) does not lower it, and it stays below lqg's
+    error over the same steps."""
+    from jointsim.studies import bound as B
+
+    scenario, quiet = bench
+    noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    end = noisy.profile.segment("first stage").end_s - 1e-4  # the first stop begins after
+    figure = B.bench_bound(noisy, "unknown_tool", end_s=end)
+    assert [j.segment for j in figure.jumps] == ["snug slowdown", "first stage"]
+    anticipating = B.bench_bound(noisy, "window", end_s=figure.window_end_s).solution.max_error
+    assert figure.solution.max_error > 1.5 * anticipating
+    louder = replace(noisy, sensors=SensorModel(replace(noisy.sensors.settings,
+                                                        torque_noise_Nm=0.2),
+                                                np.random.default_rng(0)))
+    assert B.bench_bound(louder, "unknown_tool", end_s=end).solution.max_error > \
+        figure.solution.max_error
+    trace = run_bench(scenario, noisy).trace
+    t = trace.fine["time_s"]
+    inside = (t >= figure.window_start_s - 1e-12) & (t < figure.window_end_s - 1e-12)
+    assert float(np.abs(trace.torque_error_Nm[inside]).max()) > figure.solution.max_error

@@ -10,7 +10,16 @@ near-zero R1 error with hundreds of Nm before snug); and a causal one, "without 
 a controller that cannot tell
 before snug whether the kink comes must give the same voltages until snug (delay 0: the first
 control instant after snug is the first that can react) to the real reference and to one whose
-law stays at T(snug), and the max error is over both.
+law stays at T(snug), and the max error is over both. A third figure, "unknown tool", has the
+sensors' noise in it: a controller knows the law but learns of each jump of the tool's
+acceleration (the corners of its profile) only from what it measures, so for every jump in the
+window it gives the same voltages to the real motion and to one whose jump comes LATER_BY_S
+later, until the two are told apart: the first control instant at which the two sequences of
+measurements (current, motor angle, transducer torque; the same voltages, so they differ only
+through the tool) are DETECTION_SIGMA standard deviations of the white sensor noise apart
+(their Mahalanobis distance). That is a model of a decision, not a theorem over all controllers:
+a controller that acts on less evidence is more often wrong, one that must be right in every
+run needs more; the figure is the worst jump's.
 
 The plant is the exact engine's: `exact.discretise` of `exact.linear_model` gives, per physics
 step h, x[k+1] = Phi x[k] + gamma v[k] + g[k] with the tool forcing g[k]. The decision variables
@@ -32,7 +41,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -43,6 +52,8 @@ from jointsim.engines.simulation import Bench
 from jointsim.errors import EXIT_OK, ModelError, ScenarioError
 from jointsim.joints.laws import ideal_torque
 from jointsim.physics.drivetrain import tendon_coefficients
+from jointsim.physics.linearise import AffineBench
+from jointsim.tools.profile import SpeedProfile
 
 if TYPE_CHECKING:
     import argparse
@@ -52,15 +63,31 @@ FIGURES = {
     "causal": "every step of the window, for a controller that cannot tell before snug whether "
               "the kink comes: the same voltages until snug for the real law and for one that "
               "stays at T(snug)",
+    "unknown_tool": "every step of the window, for a controller that learns of each jump of the "
+                    "tool's acceleration only from its sensors: the same voltages for the real "
+                    "motion and for one whose jump comes later, until the two are told apart "
+                    "at 3 standard deviations of the sensor noise (DETECTION_SIGMA)",
 }
 """What each figure bounds: the max error over these steps."""
-METHOD = "highs"
-"""scipy's HiGHS; it picks dual simplex or interior point itself."""
+METHODS = ("highs", "highs-ipm", "highs-ds")
+"""scipy's HiGHS, which picks dual simplex or interior point itself; where it stops without a
+status (badly scaled chains, stiff meshes) its interior point, then its dual simplex alone."""
 CAUSAL_UNTIL = "first stop"
 """The CLI's causal figure ends with this segment: its LP has two references and costs more, and
 the snug kink is where the bound binds; a shorter window only lowers the bound."""
 LEAD_S = 0.02
 """Default time the window starts before snug (s)."""
+UNANTICIPATED = ("causal", "unknown_tool")
+"""The figures of a controller that does not know the future; their window ends with the
+CAUSAL_UNTIL segment."""
+DETECTION_SIGMA = 3.0
+"""The distance, in standard deviations of the sensor noise, at which the unknown-tool figure's
+controller tells a jump from its absence: a test that decides there is still wrong in 7 % of
+cases (Phi(-3/2)), so a controller that must be right in every run needs more."""
+LATER_BY_S = 2e-3
+"""How much later the alternative motion's jump comes (s): longer than any detection."""
+TAIL_S = 3e-3
+"""How long each jump's window goes on after the jump is told apart (s)."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +114,19 @@ class TrackingProblem:
     v_max_V: float
     alternative_offset: np.ndarray | None = None
     shared_periods: int = 0
+    alternative_forcing: np.ndarray | None = None
+    alternative_counted: np.ndarray | None = None
+
+    def references(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(forcing, offset, counted) of the first reference and of the alternative, if any
+        (which has the first's forcing and counted steps unless it has its own)."""
+        first = (self.forcing, self.offset, self.counted)
+        if self.alternative_offset is None:
+            return [first]
+        return [first, (self.forcing if self.alternative_forcing is None
+                        else self.alternative_forcing, self.alternative_offset,
+                        self.counted if self.alternative_counted is None
+                        else self.alternative_counted)]
 
 
 @dataclass(frozen=True)
@@ -104,15 +144,16 @@ class TrackingSolution:
     solve_s: float
 
 
-def _period_maps(p: TrackingProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _period_maps(p: TrackingProblem, forcing: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Inside period j, x[j s + i] = Phi^i x_j + Gamma_i v_j + F[j, i] for i = 0..s: returns
     (Phi^i, Gamma_i, F) with shapes (s+1, nx, nx), (s+1, nx), (periods, s+1, nx)."""
     s, nx = p.substeps, len(p.phi)
-    periods = len(p.forcing) // s
+    periods = len(forcing) // s
     powers, gammas = np.zeros((s + 1, nx, nx)), np.zeros((s + 1, nx))
     powers[0] = np.eye(nx)
     forced = np.zeros((periods, s + 1, nx))
-    by_period = p.forcing[:periods * s].reshape(periods, s, nx)
+    by_period = forcing[:periods * s].reshape(periods, s, nx)
     for i in range(s):
         powers[i + 1] = p.phi @ powers[i]
         gammas[i + 1] = p.phi @ gammas[i] + p.gamma
@@ -120,7 +161,8 @@ def _period_maps(p: TrackingProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return powers, gammas, forced
 
 
-def _scenario_rows(p: TrackingProblem, offset: np.ndarray, maps: tuple) -> tuple:
+def _scenario_rows(p: TrackingProblem, offset: np.ndarray, counted: np.ndarray, maps: tuple
+                   ) -> tuple:
     """One reference's rows over its variables [x_0 .. x_N (nx each), v_0 .. v_{N-1}]: the
     dynamics (x_0 = x_init, x_{j+1} - Phi^s x_j - Gamma_s v_j = F[j, s]) and the error
     e_k = C Phi^i x_j + C Gamma_i v_j + C F[j, i] + d_k at the counted steps k = j s + i, as
@@ -131,7 +173,7 @@ def _scenario_rows(p: TrackingProblem, offset: np.ndarray, maps: tuple) -> tuple
     n_x = nx * (periods + 1)
     eq = _dynamics(periods, nx, powers[s], gammas[s], n_x, n_x + periods)
     eq_rhs = np.concatenate([p.x_init, forced[:, s].ravel()])
-    steps = np.flatnonzero(p.counted[:periods * s])
+    steps = np.flatnonzero(counted[:periods * s])
     jj, ii = steps // s, steps % s
     coef_x = np.einsum("n,inm->im", p.output_row, powers)[ii]  # (m, nx)
     coef_v = (gammas @ p.output_row)[ii]
@@ -154,9 +196,10 @@ def solve_tracking(p: TrackingProblem) -> TrackingSolution:
     if len(p.forcing) % s:
         raise ValueError("the window must be a whole number of control periods")
     periods = len(p.forcing) // s
-    maps = _period_maps(p)
-    offsets = [p.offset] if p.alternative_offset is None else [p.offset, p.alternative_offset]
-    blocks = [_scenario_rows(p, offset, maps) for offset in offsets]
+    blocks, maps = [], []
+    for forcing, offset, counted in p.references():
+        maps.append(_period_maps(p, forcing))
+        blocks.append(_scenario_rows(p, offset, counted, maps[-1]))
     n_x, n_block = nx * (periods + 1), nx * (periods + 1) + periods
     n_var = len(blocks) * n_block + 1
     eq = sparse.block_diag([block[0] for block in blocks], format="csr")
@@ -177,12 +220,15 @@ def solve_tracking(p: TrackingProblem) -> TrackingSolution:
     block_bounds = [(None, None)] * n_x + [(-p.v_max_V, p.v_max_V)] * periods
     bounds = np.array(block_bounds * len(blocks) + [(0, None)])
     start = time.perf_counter()
-    result = optimize.linprog(cost, A_ub=ub, b_ub=ub_rhs, A_eq=eq, b_eq=eq_rhs, bounds=bounds,
-                              method=METHOD)
+    for method in METHODS:
+        result = optimize.linprog(cost, A_ub=ub, b_ub=ub_rhs, A_eq=eq, b_eq=eq_rhs,
+                                  bounds=bounds, method=method)
+        if result.status == 0:
+            break
     solve_s = time.perf_counter() - start
     if result.status != 0:
         raise ModelError(f"the bound's linear program failed: {result.message}")
-    powers, gammas, forced = maps
+    powers, gammas, forced = maps[0]
     x = result.x[:n_x].reshape(periods + 1, nx)
     v = result.x[n_x:n_block]
     inside = np.einsum("inm,jm->jin", powers[:s], x[:-1]) + gammas[:s] * v[:, None, None] + \
@@ -223,6 +269,12 @@ class BenchBound:
     control_rate_Hz: float
     substeps: int
     voltage_limit_V: float
+    jumps: tuple[ToolJump, ...] = ()
+    worst_jump: str = ""
+
+    @property
+    def anticipation(self) -> bool:
+        return self.figure not in UNANTICIPATED
 
     def max_error_before_snug_Nm(self) -> float:
         """The optimal sequence's max |error| before snug (Nm)."""
@@ -233,24 +285,37 @@ class BenchBound:
     def summary(self) -> str:
         """One line: the figure, the bound and the LP's size."""
         s = self.solution
-        knows = "without anticipation" if self.figure == "causal" else "with anticipation"
+        knows = "with anticipation" if self.anticipation else "without anticipation"
         return (f"  {knows:20s} {self.figure:10s}: max |T_m - T_ideal| >= "
                 f"{s.max_error:.3f} Nm over {self.window_start_s:.4f}-{self.window_end_s:.4f} s"
                 f"   (its error before snug "
                 f"{self.max_error_before_snug_Nm():.3f} Nm; bounds {FIGURES[self.figure]}; "
-                f"LP {s.n_variables} variables, {s.solve_s:.1f} s)")
+                f"LP {s.n_variables} variables, {s.solve_s:.1f} s)" + self._jumps_told())
+
+    def _jumps_told(self) -> str:
+        if not self.jumps:
+            return ""
+        told = ", ".join(f"{j.segment} {(j.told_apart_s - j.time_s) * 1e3:.2f} ms"
+                         for j in self.jumps)
+        return (f"\n{'':33s}worst where the {self.worst_jump}; each jump told apart after: "
+                f"{told}")
 
     def as_json(self) -> dict:
         s = self.solution
         return {"figure": self.figure, "bounds": FIGURES[self.figure],
                 "window_start_s": self.window_start_s, "window_end_s": self.window_end_s,
                 "bound_Nm": s.max_error,
-                "anticipation": self.figure != "causal",
+                "anticipation": self.anticipation,
                 "max_error_before_snug_Nm": self.max_error_before_snug_Nm(),
                 "voltage_saturation_fraction":
                     float(np.mean(np.abs(s.voltages_V) >= 0.999 * self.voltage_limit_V)),
                 "lp_variables": s.n_variables, "lp_constraints": s.n_constraints,
-                "lp_solve_s": s.solve_s}
+                "lp_solve_s": s.solve_s,
+                **({"detection_sigma": DETECTION_SIGMA, "worst_jump": self.worst_jump,
+                    "jumps": [{"segment": j.segment, "time_s": j.time_s,
+                               "change_rad_s2": j.change_rad_s2,
+                               "told_apart_after_s": j.told_apart_s - j.time_s}
+                              for j in self.jumps]} if self.jumps else {})}
 
 
 def _tracking_state(bench: Bench, A: np.ndarray, B: np.ndarray, E: np.ndarray, f0: np.ndarray,
@@ -273,10 +338,121 @@ def _tracking_state(bench: Bench, A: np.ndarray, B: np.ndarray, E: np.ndarray, f
     return np.concatenate([q, np.full(n, speed), current])
 
 
-def _shared_periods(instants_s: np.ndarray, snug_s: float, delay_s: float) -> int:
-    """Periods whose voltage is computed from what is known at or before snug: the one starting
-    at t_j is computed at t_j - delay."""
-    return int(np.sum(instants_s - delay_s <= snug_s + 1e-12))
+def _shared_periods(instants_s: np.ndarray, until_s: float, delay_s: float) -> int:
+    """Periods whose voltage is computed from what is known at or before until_s: the one
+    starting at t_j is computed at t_j - delay."""
+    return int(np.sum(instants_s - delay_s <= until_s + 1e-12))
+
+
+@dataclass(frozen=True)
+class _Window:
+    """What every figure's LP shares: the exact plant over the window's physics steps k0..k1,
+    its start in exact tracking and the error's output row (the spring torque's bench part)."""
+
+    bench: Bench
+    model: AffineBench
+    phi: np.ndarray
+    gamma: np.ndarray
+    k0: int
+    k1: int
+    substeps: int
+    x_init: np.ndarray
+    output: np.ndarray
+    spring_tool_Nm_per_rad: float
+    v_max_V: float
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(self.k0, self.k1) * self.bench.run.timestep_s
+
+    def reference(self, profile: SpeedProfile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(tool forcing, error offset spring_tool theta_t - T_ideal, tool angle rad) of a tool
+        motion over the window's steps."""
+        h = self.bench.run.timestep_s
+        exact = discretise(self.model, profile, h, self.k1)
+        angle, _, accel = profile.sample(self.times)
+        ideal = ideal_torque(self.bench.law, self.bench.screw_inertia_kgm2, angle, accel)
+        return (exact.forcing[self.k0:self.k1], self.spring_tool_Nm_per_rad * angle - ideal,
+                angle)
+
+    def ended_at(self, end_s: float) -> _Window:
+        """The same window ending at the first control instant at or after end_s."""
+        period = self.bench.run.timestep_s * self.substeps
+        last = int(np.ceil(end_s / period - 1e-9))
+        return replace(self, k1=min(self.k1, last * self.substeps))
+
+
+def _window(bench: Bench, lead_s: float, end_s: float, voltage_limit_V: float | None
+            ) -> _Window:
+    """The window from `lead_s` before snug (rounded down to a control instant, where the
+    bench tracks the tool at constant speed) to end_s (rounded up)."""
+    train, run, profile = bench.drivetrain, bench.run, bench.profile
+    h, s = run.timestep_s, run.substeps()
+    period = h * s
+    v_max = train.parameters().voltage_limit_V if voltage_limit_V is None else voltage_limit_V
+    snug = profile.segment("snug slowdown").end_s
+    first = int(np.floor((snug - lead_s) / period + 1e-9))
+    last = int(np.ceil(end_s / period - 1e-9))
+    if first < 0:
+        raise ScenarioError(f"bound: the lead {lead_s:g} s reaches before the start of the run "
+                            f"(snug at {snug:g} s)")
+    model = linear_model(train)
+    t0 = first * period
+    angle, speed, accel = (float(value) for value in profile.state_at(t0))
+    if abs(accel) > 0 or abs(float(bench.law.slope(angle))) > 0:
+        raise ScenarioError(f"bound: the window must start where the tool turns at constant "
+                            f"speed on a flat part of the joint law; at {t0:g} s it does "
+                            f"not (choose another lead than {lead_s:g} s)")
+    coef = tendon_coefficients(train.model, train.spring_tendon)  # hinges: dof = qpos
+    k_s = train.parameters().spring_stiffness_Nm_per_rad
+    spring_bench, spring_tool = k_s * coef[model.bench_dofs], k_s * coef[train.tool_dof]
+    ideal = float(ideal_torque(bench.law, bench.screw_inertia_kgm2, np.array([angle]),
+                               np.array([accel]))[0])
+    x_init = _tracking_state(bench, model.A, model.B, model.E, model.f0, spring_bench,
+                             spring_tool, angle, speed, ideal)
+    output = np.zeros(len(model.A))
+    output[:len(spring_bench)] = spring_bench
+    step = discretise(model, profile, h, 1)
+    return _Window(bench, model, step.phi, step.gamma, first * s, last * s, s, x_init, output,
+                   float(spring_tool), v_max)
+
+
+def _solve(window: _Window, figure: str, forcing: np.ndarray, offset: np.ndarray,
+           alternative: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+           shared_until_s: float = 0.0) -> BenchBound:
+    """The LP of one window, with an alternative (forcing, offset, counted) that shares its
+    voltages with the first reference for the periods computed at or before shared_until_s."""
+    bench, s = window.bench, window.substeps
+    h = bench.run.timestep_s
+    times = window.times
+    forcing_b, offset_b, counted_b = alternative if alternative else (None, None, None)
+    problem = TrackingProblem(phi=window.phi, gamma=window.gamma, forcing=forcing,
+                              output_row=window.output, offset=offset,
+                              counted=np.ones(len(times), bool), substeps=s,
+                              x_init=window.x_init, v_max_V=window.v_max_V,
+                              alternative_offset=offset_b, alternative_forcing=forcing_b,
+                              alternative_counted=counted_b,
+                              shared_periods=_shared_periods(
+                                  times[::s], shared_until_s,
+                                  bench.run.delay_samples * h * s) if alternative else 0)
+    return BenchBound(figure=figure, solution=solve_tracking(problem),
+                      window_start_s=window.k0 * h, window_end_s=window.k1 * h,
+                      snug_s=bench.profile.segment("snug slowdown").end_s,
+                      control_rate_Hz=bench.run.control_rate_Hz, substeps=s,
+                      voltage_limit_V=window.v_max_V)
+
+
+def figure_end_s(bench: Bench, figure: str) -> float | None:
+    """Where a figure's window ends as jointsim reports it: with the CAUSAL_UNTIL segment for
+    the figures without anticipation (their LPs have two references and cost more; the snug
+    kink and the jumps around it are where they bind), otherwise the end of the final stop."""
+    return bench.profile.segment(CAUSAL_UNTIL).end_s if figure in UNANTICIPATED else None
+
+
+def bench_figures(bench: Bench, lead_s: float = LEAD_S) -> list[BenchBound]:
+    """Every figure of FIGURES, each over its window (`figure_end_s`)."""
+    return [bench_bound(bench, figure, lead_s, figure_end_s(bench, figure))
+            for figure in FIGURES]
 
 
 def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
@@ -284,48 +460,138 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
     """The physical bound of `bench` (its drivetrain must be linear) over the window from
     `lead_s` before snug to end_s (default: the end of the final stop); `figure` (FIGURES) says
     which steps' error is bounded; voltage_limit_V: the drivetrain's unless given."""
-    train, run, profile = bench.drivetrain, bench.run, bench.profile
-    h, s = run.timestep_s, run.substeps()
-    period = h * s
-    v_max = train.parameters().voltage_limit_V if voltage_limit_V is None else voltage_limit_V
-    snug = profile.segment("snug slowdown").end_s
-    first = int(np.floor((snug - lead_s) / period + 1e-9))
+    profile = bench.profile
     end_s = profile.segment("final stop").end_s if end_s is None else end_s
-    last = int(np.ceil(end_s / period - 1e-9))
-    if first < 0:
-        raise ScenarioError(f"bound: the lead {lead_s:g} s reaches before the start of the run "
-                            f"(snug at {snug:g} s)")
-    model = linear_model(train)
-    exact = discretise(model, profile, h, last * s)
-    k0, k1 = first * s, last * s
-    times = np.arange(k0, k1) * h
-    angle, speed, accel = profile.sample(times)
-    ideal = ideal_torque(bench.law, bench.screw_inertia_kgm2, angle, accel)
-    coef = tendon_coefficients(train.model, train.spring_tendon)  # hinges: dof = qpos
-    k_s = train.parameters().spring_stiffness_Nm_per_rad
-    spring_bench, spring_tool = k_s * coef[model.bench_dofs], k_s * coef[train.tool_dof]
-    nx = len(model.A)
-    if abs(accel[0]) > 0 or abs(float(bench.law.slope(angle[0]))) > 0:
-        raise ScenarioError(f"bound: the window must start where the tool turns at constant "
-                            f"speed on a flat part of the joint law; at {times[0]:g} s it does "
-                            f"not (choose another lead than {lead_s:g} s)")
-    x_init = _tracking_state(bench, model.A, model.B, model.E, model.f0, spring_bench,
-                             spring_tool, angle[0], speed[0], ideal[0])
-    flat = ideal_torque(bench.law, bench.screw_inertia_kgm2,
-                        np.minimum(angle, bench.law.snug_angle_rad), accel)
-    output = np.zeros(nx)
-    output[:len(spring_bench)] = spring_bench
-    problem = TrackingProblem(phi=exact.phi, gamma=exact.gamma, forcing=exact.forcing[k0:k1],
-                              output_row=output, offset=spring_tool * angle - ideal,
-                              counted=np.ones(len(times), bool), substeps=s,
-                              x_init=x_init, v_max_V=v_max,
-                              alternative_offset=spring_tool * angle - flat
-                              if figure == "causal" else None,
-                              shared_periods=_shared_periods(times[::s], snug,
-                                                             run.delay_samples * period))
-    return BenchBound(figure=figure, solution=solve_tracking(problem), window_start_s=k0 * h,
-                      window_end_s=k1 * h, snug_s=snug, control_rate_Hz=run.control_rate_Hz,
-                      substeps=s, voltage_limit_V=v_max)
+    window = _window(bench, lead_s, end_s, voltage_limit_V)
+    forcing, offset, _ = window.reference(profile)
+    if figure == "window":
+        return _solve(window, figure, forcing, offset)
+    if figure == "causal":
+        angle, _, accel = profile.sample(window.times)
+        flat = ideal_torque(bench.law, bench.screw_inertia_kgm2,
+                            np.minimum(angle, bench.law.snug_angle_rad), accel)
+        alternative = (forcing, window.spring_tool_Nm_per_rad * angle - flat,
+                       np.ones(len(angle), bool))
+        return _solve(window, figure, forcing, offset, alternative,
+                      profile.segment("snug slowdown").end_s)
+    if figure == "unknown_tool":
+        longer = min(end_s + LATER_BY_S + TAIL_S, profile.duration_s)
+        return unknown_tool_bound(_window(bench, lead_s, longer, voltage_limit_V), end_s)
+    raise ValueError(f"unknown figure {figure!r}; choose among {', '.join(FIGURES)}")
+
+
+@dataclass(frozen=True)
+class ToolJump:
+    """A jump of the tool's acceleration at a segment boundary: the segment that begins, when
+    (s), by how much (rad/s^2), and when the sensors tell it from the alternative (s)."""
+
+    segment: str
+    time_s: float
+    change_rad_s2: float
+    told_apart_s: float = float("nan")
+
+
+def tool_jumps(profile: SpeedProfile, start_s: float, end_s: float) -> list[tuple[int, ToolJump]]:
+    """(index of the segment that ends, the jump) of every acceleration jump in
+    (start_s, end_s]."""
+    jumps = []
+    segments = profile.segments
+    for k, (before, after) in enumerate(zip(segments[:-1], segments[1:], strict=True)):
+        change = after.accel_rad_s2 - before.accel_rad_s2
+        if start_s < before.end_s <= end_s and change != 0.0:
+            jumps.append((k, ToolJump(after.name, before.end_s, change)))
+    return jumps
+
+
+def later_jump(profile: SpeedProfile, index: int, later_by_s: float) -> SpeedProfile:
+    """The profile whose segment `index` lasts later_by_s longer (at its own acceleration), the
+    segments after it unchanged but for the speed they start from (a plateau stays a plateau):
+    a tool motion identical to the profile until its jump at the end of that segment."""
+    pieces, carried = [], 0.0
+    for k, seg in enumerate(profile.segments):
+        duration = seg.duration_s + (later_by_s if k == index else 0.0)
+        start = seg.start_speed_rad_s if k <= index else carried
+        end = start + seg.accel_rad_s2 * duration if k == index else (
+            start if k > index and seg.accel_rad_s2 == 0.0 else seg.end_speed_rad_s)
+        pieces.append((seg.name, duration, start, end))
+        carried = end
+    return SpeedProfile(pieces)
+
+
+def _measurement_rows(window: _Window) -> tuple[np.ndarray, np.ndarray, float]:
+    """The bench state's rows of the measured current, motor angle and transducer torque, their
+    noise standard deviations, and the transducer torque's coefficient on the tool angle."""
+    train, settings = window.bench.drivetrain, window.bench.sensors.settings
+    bench_dofs = list(window.model.bench_dofs)
+    n = len(bench_dofs)
+    rows = np.zeros((3, len(window.phi)))
+    rows[0, -1] = 1.0
+    rows[1, bench_dofs.index(train.rotor_dof)] = 1.0
+    transducer = tendon_coefficients(train.model, train.transducer_tendon) * \
+        train.transducer_stiffness_Nm_per_rad
+    rows[2, :n] = transducer[bench_dofs]
+    sigma = np.array([settings.current_noise_A, settings.angle_noise_rad,
+                      settings.torque_noise_Nm]) if settings.noise else np.zeros(3)
+    return rows, sigma, float(transducer[train.tool_dof])
+
+
+def told_apart_at(window: _Window, first: tuple[np.ndarray, np.ndarray],
+                  second: tuple[np.ndarray, np.ndarray], sigmas: float = DETECTION_SIGMA
+                  ) -> float:
+    """The first control instant (s) at which the measurements of two tool motions ((forcing,
+    tool angle) over the window's steps) under the same voltages differ by `sigmas` standard
+    deviations of the sensor noise: the Mahalanobis distance of the whole sequence of
+    measurements so far, white noise on the current, the motor angle and the transducer torque
+    (the channels the controllers read); a channel without noise tells them apart as soon as
+    they differ at all (by more than rounding)."""
+    rows, sigma, tool_coef = _measurement_rows(window)
+    s = window.substeps
+    difference = np.zeros(len(window.phi))
+    distance = 0.0
+    scale = np.array([1.0, 1.0, 1.0 + abs(tool_coef)])
+    for k in range(window.k1 - window.k0):
+        if k % s == 0:
+            seen = rows @ difference
+            seen[2] += tool_coef * (first[1][k] - second[1][k])
+            exact = sigma == 0.0
+            if np.any(np.abs(seen[exact]) > 1e-12 * scale[exact]):
+                return float(window.times[k])
+            distance += float(np.sum((seen[~exact] / sigma[~exact])**2))
+            if distance >= sigmas**2:
+                return float(window.times[k])
+        difference = window.phi @ difference + first[0][k] - second[0][k]
+    return float("inf")
+
+
+def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_SIGMA
+                       ) -> BenchBound:
+    """The unknown-tool figure: for every jump of the tool's acceleration in the window, the
+    LP with an alternative motion whose jump comes LATER_BY_S later, sharing the voltages
+    computed until the sensors tell the two apart; the alternative's error counts while the
+    voltages are shared (after that the controller knows which motion it has). The window of
+    each jump ends TAIL_S after that instant. The figure is the worst jump's; `jumps` of the
+    result lists every jump and when it is told apart."""
+    profile = window.bench.profile
+    worst, jumps = None, []
+    forcing, offset, angle = window.reference(profile)
+    for index, jump in tool_jumps(profile, window.k0 * window.bench.run.timestep_s, end_s):
+        alternative = later_jump(profile, index, LATER_BY_S)
+        forcing_b, offset_b, angle_b = window.reference(alternative)
+        told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
+        jump = replace(jump, told_apart_s=told)
+        jumps.append(jump)
+        short = window.ended_at(min(told, jump.time_s + LATER_BY_S) + TAIL_S)
+        n = short.k1 - short.k0
+        period = window.bench.run.timestep_s * window.substeps
+        delay = window.bench.run.delay_samples * period
+        counted = short.times <= told + delay + 1e-12
+        bound = _solve(short, "unknown_tool", forcing[:n], offset[:n],
+                       (forcing_b[:n], offset_b[:n], counted), told - 1e-9)
+        if worst is None or bound.solution.max_error > worst.solution.max_error:
+            worst = replace(bound, worst_jump=f"{jump.segment} begins at {jump.time_s:.4f} s")
+    if worst is None:
+        raise ScenarioError("bound: the tool's acceleration does not jump in the window")
+    return replace(worst, jumps=tuple(jumps))
 
 
 def cmd_bound(args: argparse.Namespace) -> int:
@@ -338,18 +604,17 @@ def cmd_bound(args: argparse.Namespace) -> int:
         raise ScenarioError(f"{scenario.source} [tool]: the bound needs the tool's motion in "
                             f"advance: kind = \"profile\" (a program decides it during the run)")
     bench = build_bench(scenario)
-    lead, causal_end = args.lead_ms * 1e-3, bench.profile.segment(CAUSAL_UNTIL).end_s
-    bounds = [bench_bound(bench, figure, lead, causal_end if figure == "causal" else None)
-              for figure in FIGURES]
+    bounds = bench_figures(bench, args.lead_ms * 1e-3)
     window = bounds[0]
     print(f"jointsim bound: {run_label(scenario)}  (drivetrain {scenario.drivetrain.name}, "
-          f"{window.control_rate_Hz / 1e3:g} kHz ZOH, |v| <= {window.voltage_limit_V:g} V, no "
-          f"noise; the delay does not matter with anticipation, the causal figure has the "
-          f"scenario's, {bench.run.delay_samples} sample)")
+          f"{window.control_rate_Hz / 1e3:g} kHz ZOH, |v| <= {window.voltage_limit_V:g} V; no "
+          f"noise but in unknown_tool's detection; the delay does not matter with "
+          f"anticipation, the figures without have the scenario's, "
+          f"{bench.run.delay_samples} sample)")
     print(f"  window {window.window_start_s:.4f}-{window.window_end_s:.4f} s: "
           f"{(window.snug_s - window.window_start_s) * 1e3:.1f} ms before snug "
-          f"({window.snug_s:.4f} s) to the end of the final stop (causal: of the {CAUSAL_UNTIL}, "
-          f"a lower bound of the whole window's), starting in exact tracking")
+          f"({window.snug_s:.4f} s) to the end of the final stop (without anticipation: of the "
+          f"{CAUSAL_UNTIL}, a lower bound of the whole window's), starting in exact tracking")
     for bound in bounds:
         print(bound.summary())
     if args.out is not None:

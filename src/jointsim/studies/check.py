@@ -184,13 +184,10 @@ def _demands(scenario: Scenario, plant: DrivetrainParameters, path_stiffness: fl
 def _bounds(scenario: Scenario) -> tuple[tuple[dict, ...], str]:
     """The physical bound's figures for the scenario (studies/bound.py), or none and why."""
     from jointsim.io.scenario import build_bench
-    from jointsim.studies.bound import CAUSAL_UNTIL, FIGURES, bench_bound
+    from jointsim.studies.bound import bench_figures
 
     try:
-        bench = build_bench(scenario)
-        causal_end = bench.profile.segment(CAUSAL_UNTIL).end_s
-        return tuple(bench_bound(bench, figure, end_s=causal_end if figure == "causal"
-                                 else None).as_json() for figure in FIGURES), ""
+        return tuple(bound.as_json() for bound in bench_figures(build_bench(scenario))), ""
     except JointsimError as exc:
         return (), str(exc)
 
@@ -291,7 +288,8 @@ def format_report(r: CheckReport) -> str:
 def _bound_text(r: CheckReport) -> list[str]:
     if not r.bounds:
         return [f"  physical bound (jointsim bound): {r.bound_note}"]
-    lines = [f"  physical bound (jointsim bound, no noise; R1 limit {r.r1_limit_Nm:g} Nm):"]
+    lines = [f"  physical bound (jointsim bound; R1 limit {r.r1_limit_Nm:g} Nm; no noise, but "
+             f"for unknown_tool, which has the sensors'):"]
     for b in r.bounds:
         knows = "with anticipation   " if b["anticipation"] else "without anticipation"
         verdict = "reachable" if b["bound_Nm"] <= r.r1_limit_Nm else "OUT OF REACH"

@@ -307,12 +307,10 @@ def _table(rows: Sequence[dict[str, Any]], title: str) -> list[str]:
 def _bounds(bench: Bench) -> tuple[list[dict[str, Any]], str]:
     """The bound's figures, or none and why (a linear program that fails is reported, the
     design is kept)."""
-    from jointsim.studies.bound import CAUSAL_UNTIL, FIGURES, bench_bound
+    from jointsim.studies.bound import bench_figures
 
-    causal_end = bench.profile.segment(CAUSAL_UNTIL).end_s
     try:
-        return [bench_bound(bench, figure, end_s=causal_end if figure == "causal" else None
-                            ).as_json() for figure in FIGURES], ""
+        return [bound.as_json() for bound in bench_figures(bench)], ""
     except JointsimError as exc:
         return [], str(exc)
 
