@@ -11,8 +11,9 @@ controller was designed with; a drivetrain the controller refuses to be designed
 --designs DIR: run each drivetrain with the controller `jointsim design` made for it, read from
 DIR/<drivetrain>/scenario.toml (`jointsim design models/drivetrains/X/X.xml --out DIR/X`; the
 default controller where there is none). --bounds: add the physical bound (`jointsim bound`,
-with and without anticipation) of each drivetrain, so that the controller's error can be read
-against what the motor could do at all (a linear program each, 10-30 s).
+with anticipation, without it, and with the tool unknown but through the sensors) of each
+drivetrain, so that the controller's error can be read against what the motor could do at all
+(linear programs, 20-150 s a drivetrain).
 """
 
 from __future__ import annotations
@@ -39,25 +40,24 @@ def _scenario(path: Path, controller: str, overrides: list[str], designs: Path |
 
 
 def _bound_text(result) -> str:
-    from jointsim.studies.bound import CAUSAL_UNTIL, bench_bound
+    from jointsim.studies.bound import bench_figures
 
-    bench = result.bench
     try:
-        window = bench_bound(bench, "window").solution.max_error
-        causal = bench_bound(bench, "causal",
-                             end_s=bench.profile.segment(CAUSAL_UNTIL).end_s).solution.max_error
+        figures = [bound.solution.max_error for bound in bench_figures(result.bench)]
     except JointsimError as exc:
-        return f"{'-':>7s} {'-':>7s}  bound: {str(exc)[:40]}"
-    return f"{window:7.3f} {causal:7.3f}"
+        return f"{'-':>7s} {'-':>7s} {'-':>7s}  bound: {str(exc)[:40]}"
+    return " ".join(f"{value:7.3f}" for value in figures)
 
 
 def compare(controller: str, overrides: list[str], designs: Path | None = None,
             bounds: bool = False) -> list[str]:
     header = (f"{'drivetrain':<14s} {'weights':<8s} {'status':<10s} {'max err':>9s} {'R1':>4s} "
               f"{'peak V':>7s} {'sat':>6s} {'peak A':>7s} {'2-mass err':>10s}"
-              + (f" {'bound':>7s} {'causal':>7s}" if bounds else "") + "  message")
+              + (f" {'bound':>7s} {'causal':>7s} {'unknown':>7s}" if bounds else "")
+              + "  message")
     rows = [f"controller {controller}; max err = max |T_m - T_ideal| after snug (Nm)"
-            + ("; bound / causal: the physical bound with / without anticipation (Nm)"
+            + ("; bound / causal / unknown: the physical bound with / without anticipation "
+               "of the kink / with the tool's jumps known only through the sensors (Nm)"
                if bounds else ""), header]
     for path in shipped_drivetrains():
         scenario, weights = _scenario(path, controller, overrides, designs)

@@ -199,9 +199,11 @@ def _add_check(commands: argparse._SubParsersAction) -> None:
 def _add_bound(commands: argparse._SubParsersAction) -> None:
     bound = _subparser(commands, "bound", "the physical bound on the torque error (an LP)",
                        "The smallest max |T_m - T_ideal| any controller could reach with this "
-                       "motor and drivetrain at its voltage limit, knowing the tool's motion: a "
-                       "linear program over the held voltages (studies/bound.py). Needs a linear "
-                       "drivetrain.")
+                       "motor and drivetrain at its voltage limit, as linear programs over the "
+                       "held voltages (studies/bound.py): knowing the tool's motion; not knowing "
+                       "whether the snug kink comes; and learning of each jump of the tool's "
+                       "acceleration only through the noisy sensors (told apart at 3 sigma). "
+                       "Needs a linear drivetrain.")
     bound.add_argument("scenario", nargs="?", default=None,
                        help="scenario TOML or drivetrain MJCF (default: two_stage_hard)")
     bound.add_argument("--joint", default=None, choices=JOINTS, help="joint law")

@@ -4,9 +4,9 @@ The smallest max |T_m - T_ideal| over the R1 window (after snug, while the tool 
 controller could reach with this motor and drivetrain at its voltage limit, knowing the tool's
 whole motion in advance ("with anticipation": the true lower bound). No noise; the computation
 delay does not matter: with the future known, a sequence delayed by one period is the same set of
-sequences shifted by one period. Two figures (FIGURES): the max error over every step of the
+sequences shifted by one period. Three figures (FIGURES): the max error over every step of the
 window (the error before snug counts too: left free, an anticipating controller would buy a
-near-zero R1 error with hundreds of Nm before snug); and a causal one, "without anticipation":
+near-zero R1 error with hundreds of Nm before snug); a causal one, "without anticipation":
 a controller that cannot tell
 before snug whether the kink comes must give the same voltages until snug (delay 0: the first
 control instant after snug is the first that can react) to the real reference and to one whose
