@@ -317,3 +317,73 @@ def test_unknown_tool_figure_is_above_anticipation_and_grows_with_the_noise(benc
     t = trace.fine["time_s"]
     inside = (t >= figure.window_start_s - 1e-12) & (t < figure.window_end_s - 1e-12)
     assert float(np.abs(trace.torque_error_Nm[inside]).max()) > figure.solution.max_error
+
+
+def test_lp_falls_back_to_the_other_highs_methods(monkeypatch) -> None:
+    """Where HiGHS's default stops without a status (gear_stage's stiff mesh did), the interior
+    point method, then the dual simplex, are tried; the answer is still the hand-derived one,
+    and an LP that no method solves is a ModelError naming the failure."""
+    from scipy import optimize
+
+    from jointsim.errors import ModelError
+    from jointsim.studies import bound as B
+
+    a, b, v_max, rho, tau = 2.0, 2.0, 1.0, 3.0, 0.1
+    h, substeps = 1e-3, 2
+    n = round(tau / h) + 4
+    t = np.arange(n) * h
+    phi = np.exp(-a * h)
+    problem = TrackingProblem(phi=np.array([[phi]]), gamma=np.array([b * (1 - phi) / a]),
+                              forcing=np.zeros((n, 1)), output_row=np.array([-1.0]),
+                              offset=rho * t, counted=t <= tau + 1e-12, substeps=substeps,
+                              x_init=np.zeros(1), v_max_V=v_max)
+    real = optimize.linprog
+    tried = []
+
+    def flaky(*args, method, **kwargs):
+        tried.append(method)
+        if method != "highs-ds":
+            return optimize.OptimizeResult(status=4, message="HiGHS Status 0: Not Set")
+        return real(*args, method=method, **kwargs)
+
+    monkeypatch.setattr(B.optimize, "linprog", flaky)
+    assert solve_tracking(problem).max_error == pytest.approx(
+        kinked_ramp_bound(a, b, v_max, rho, 0.0, tau), rel=1e-6)
+    assert tried == list(B.METHODS)
+    monkeypatch.setattr(B.optimize, "linprog", lambda *args, **kwargs: optimize.OptimizeResult(
+        status=4, message="HiGHS Status 0: Not Set"))
+    with pytest.raises(ModelError, match="Not Set"):
+        solve_tracking(problem)
+
+
+def test_free_start_is_the_bound_with_a_long_enough_lead() -> None:
+    """x_init None leaves the LP the start state: on the kinked ramp without lead, it starts
+    at x(0) = E, as a long lead would have let it get there, so the bound is the one with lead,
+    (rho tau - (bV/a)(1 - q)) / (1 + q), not the one from x(0) = 0."""
+    a, b, v_max, rho, tau = 2.0, 2.0, 1.0, 3.0, 0.1
+    h, substeps = 1e-3, 2
+    n = round(tau / h) + 2 * substeps
+    t = np.arange(n) * h
+    phi = np.exp(-a * h)
+    problem = TrackingProblem(phi=np.array([[phi]]), gamma=np.array([b * (1 - phi) / a]),
+                              forcing=np.zeros((n, 1)), output_row=np.array([-1.0]),
+                              offset=rho * t, counted=t <= tau + 1e-12, substeps=substeps,
+                              x_init=None, v_max_V=v_max)
+    q = np.exp(-a * tau)
+    expected = (rho * tau - b * v_max / a * (1.0 - q)) / (1.0 + q)
+    assert solve_tracking(problem).max_error == pytest.approx(expected, rel=1e-6)
+
+
+def test_unknown_tool_figure_does_not_need_the_whole_lead(bench, monkeypatch) -> None:
+    """Each jump's LP starting JUMP_LEAD_S before it in a free state gives the figure of the
+    LPs that start in exact tracking at the window's start (the relaxation is not below it by
+    more than the solver's tolerance here, and never above it)."""
+    from jointsim.studies import bound as B
+
+    noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    end = noisy.profile.segment("first stage").end_s - 1e-4
+    short = B.bench_bound(noisy, "unknown_tool", end_s=end).solution.max_error
+    monkeypatch.setattr(B, "JUMP_LEAD_S", 1.0)
+    whole = B.bench_bound(noisy, "unknown_tool", end_s=end).solution.max_error
+    assert short <= whole + 1e-7
+    assert short == pytest.approx(whole, rel=1e-3)

@@ -88,6 +88,8 @@ LATER_BY_S = 2e-3
 """How much later the alternative motion's jump comes (s): longer than any detection."""
 TAIL_S = 3e-3
 """How long each jump's window goes on after the jump is told apart (s)."""
+JUMP_LEAD_S = 5e-3
+"""How long before its jump each jump's window starts at the latest (s)."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +99,8 @@ class TrackingProblem:
 
     The error at step k is output_row @ x[k] + offset[k] (offset: the part that does not depend on
     x, e.g. minus the reference); it is bounded where `counted` is true. x_init: the state at k = 0
+    (None: free, the LP chooses it, the same for both references; a relaxation, so the result
+    stays a lower bound)
     (a control instant); v_max_V: the voltage limit. n must be a whole number of periods.
 
     alternative_offset: a second reference a causal controller cannot tell from the first during
@@ -110,7 +114,7 @@ class TrackingProblem:
     offset: np.ndarray
     counted: np.ndarray
     substeps: int
-    x_init: np.ndarray
+    x_init: np.ndarray | None
     v_max_V: float
     alternative_offset: np.ndarray | None = None
     shared_periods: int = 0
@@ -172,7 +176,10 @@ def _scenario_rows(p: TrackingProblem, offset: np.ndarray, counted: np.ndarray, 
     periods = len(forced)
     n_x = nx * (periods + 1)
     eq = _dynamics(periods, nx, powers[s], gammas[s], n_x, n_x + periods)
-    eq_rhs = np.concatenate([p.x_init, forced[:, s].ravel()])
+    eq_rhs = np.concatenate([np.zeros(nx) if p.x_init is None else p.x_init,
+                             forced[:, s].ravel()])
+    if p.x_init is None:  # x_0 is free
+        eq, eq_rhs = eq[nx:], eq_rhs[nx:]
     steps = np.flatnonzero(counted[:periods * s])
     jj, ii = steps // s, steps % s
     coef_x = np.einsum("n,inm->im", p.output_row, powers)[ii]  # (m, nx)
@@ -211,6 +218,12 @@ def solve_tracking(p: TrackingProblem) -> TrackingSolution:
                                                              n_block + n_x + shared])),
                                  shape=(len(shared), n_var - 1))
         eq, eq_rhs = sparse.vstack([eq, same]), np.r_[eq_rhs, np.zeros(len(shared))]
+    if len(blocks) == 2 and p.x_init is None:  # one free start for both references
+        start = np.arange(nx)
+        same = sparse.csr_matrix((np.r_[np.ones(nx), -np.ones(nx)],
+                                  (np.tile(start, 2), np.r_[start, n_block + start])),
+                                 shape=(nx, n_var - 1))
+        eq, eq_rhs = sparse.vstack([eq, same]), np.r_[eq_rhs, np.zeros(nx)]
     eq = sparse.hstack([eq, sparse.csr_matrix((eq.shape[0], 1))], format="csr")
     ub = sparse.block_diag([block[2] for block in blocks], format="csr")
     ub = sparse.hstack([ub, -np.ones((ub.shape[0], 1))], format="csr")
@@ -356,7 +369,7 @@ class _Window:
     k0: int
     k1: int
     substeps: int
-    x_init: np.ndarray
+    x_init: np.ndarray | None
     output: np.ndarray
     spring_tool_Nm_per_rad: float
     v_max_V: float
@@ -374,6 +387,16 @@ class _Window:
         ideal = ideal_torque(self.bench.law, self.bench.screw_inertia_kgm2, angle, accel)
         return (exact.forcing[self.k0:self.k1], self.spring_tool_Nm_per_rad * angle - ideal,
                 angle)
+
+    def started_at(self, start_s: float) -> _Window:
+        """The same window from the last control instant at or before start_s, if that is
+        later than its own start, with a free starting state (a relaxation: the figure over it
+        is still a lower bound)."""
+        period = self.bench.run.timestep_s * self.substeps
+        first = int(np.floor(start_s / period + 1e-9)) * self.substeps
+        if first <= self.k0:
+            return self
+        return replace(self, k0=first, x_init=None)
 
     def ended_at(self, end_s: float) -> _Window:
         """The same window ending at the first control instant at or after end_s."""
@@ -570,7 +593,9 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
     computed until the sensors tell the two apart; the alternative's error counts while the
     voltages are shared (after that the controller knows which motion it has). The window of
     each jump ends TAIL_S after that instant. The figure is the worst jump's; `jumps` of the
-    result lists every jump and when it is told apart."""
+    result lists every jump and when it is told apart. A jump more than JUMP_LEAD_S after the
+    window's start has its LP start JUMP_LEAD_S before it, in a free state (a relaxation), so
+    that a long first stage (the soft joint's) does not make the LPs long."""
     profile = window.bench.profile
     worst, jumps = None, []
     forcing, offset, angle = window.reference(profile)
@@ -580,13 +605,14 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
         told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
         jump = replace(jump, told_apart_s=told)
         jumps.append(jump)
-        short = window.ended_at(min(told, jump.time_s + LATER_BY_S) + TAIL_S)
-        n = short.k1 - short.k0
+        short = window.started_at(jump.time_s - JUMP_LEAD_S).ended_at(
+            min(told, jump.time_s + LATER_BY_S) + TAIL_S)
+        steps = slice(short.k0 - window.k0, short.k1 - window.k0)
         period = window.bench.run.timestep_s * window.substeps
         delay = window.bench.run.delay_samples * period
         counted = short.times <= told + delay + 1e-12
-        bound = _solve(short, "unknown_tool", forcing[:n], offset[:n],
-                       (forcing_b[:n], offset_b[:n], counted), told - 1e-9)
+        bound = _solve(short, "unknown_tool", forcing[steps], offset[steps],
+                       (forcing_b[steps], offset_b[steps], counted), told - 1e-9)
         if worst is None or bound.solution.max_error > worst.solution.max_error:
             worst = replace(bound, worst_jump=f"{jump.segment} begins at {jump.time_s:.4f} s")
     if worst is None:
