@@ -163,20 +163,27 @@ def _workers_of(pid):
     return found
 
 
+def _sweep_with_runs_done(path, out, done, stderr):
+    """A 2-worker sweep started in a process of its own, once `done` runs are in its results
+    (or a minute has passed): the process and the results file."""
+    parent = subprocess.Popen([sys.executable, "-m", "jointsim.cli", "sweep", str(path),
+                               "--out", str(out), "--workers", "2"],
+                              stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+    results = out / "results.jsonl"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and parent.poll() is None:
+        if results.exists() and len(results.read_text().splitlines()) >= done:
+            break
+        time.sleep(0.05)
+    assert parent.poll() is None, "the sweep ended before it could be stopped"
+    return parent, results
+
+
 def test_a_sigkilled_sweep_resumes_with_every_run_once_and_no_worker_left(tmp_path, capsys):
     path = sweep_file(tmp_path, [{"key": "run.seed", "values": list(range(16))}],
                       "engine_check = 0")
     out = tmp_path / "out"
-    command = [sys.executable, "-m", "jointsim.cli", "sweep", str(path), "--out", str(out),
-               "--workers", "2"]
-    parent = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    results = out / "results.jsonl"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and parent.poll() is None:
-        if results.exists() and len(results.read_text().splitlines()) >= 3:
-            break
-        time.sleep(0.05)
-    assert parent.poll() is None, "the sweep ended before it could be killed"
+    parent, results = _sweep_with_runs_done(path, out, 3, subprocess.DEVNULL)
     assert _workers_of(parent.pid), "no worker seen"
     parent.send_signal(signal.SIGKILL)
     parent.wait()
@@ -202,16 +209,7 @@ def test_sigterm_ends_a_sweep_at_once_keeping_its_runs(tmp_path):
     path = sweep_file(tmp_path, [{"key": "run.seed", "values": list(range(16))}],
                       "engine_check = 0")
     out = tmp_path / "out"
-    parent = subprocess.Popen([sys.executable, "-m", "jointsim.cli", "sweep", str(path),
-                               "--out", str(out), "--workers", "2"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    results = out / "results.jsonl"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and parent.poll() is None:
-        if results.exists() and len(results.read_text().splitlines()) >= 2:
-            break
-        time.sleep(0.05)
-    assert parent.poll() is None, "the sweep ended before it could be stopped"
+    parent, results = _sweep_with_runs_done(path, out, 2, subprocess.PIPE)
     parent.send_signal(signal.SIGTERM)
     _, err = parent.communicate(timeout=10)
     assert parent.returncode == 1

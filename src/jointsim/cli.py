@@ -72,6 +72,16 @@ def _subparser(commands: argparse._SubParsersAction, name: str, summary: str,
                                formatter_class=_HelpFormatter, epilog=EXIT_STATUS_HELP)
 
 
+def _add_workers(parser: argparse.ArgumentParser, scheduler: bool = False) -> None:
+    """The pool options of the commands that run many tightenings."""
+    parser.add_argument("--workers", type=int, default=None,
+                        help="local worker processes (default: one per processor)")
+    if scheduler:
+        parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                            help="run on the Dask distributed cluster at ADDRESS (e.g. "
+                                 "tcp://127.0.0.1:8786) instead of local workers")
+
+
 def _add_set(parser: argparse.ArgumentParser, what: str = "scenario") -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.KEY=VALUE",
@@ -161,8 +171,7 @@ def _add_evaluation(commands: argparse._SubParsersAction) -> None:
     ev.add_argument("--corners", type=int, default=MODEL_ERROR_CORNERS,
                     help=f"how many of the {MODEL_ERROR_CORNERS} model-error corners to run")
     ev.add_argument("--seeds", type=int, default=5, help="noise condition: seeds 0..N-1")
-    ev.add_argument("--workers", type=int, default=None,
-                    help="worker processes (default: one per processor)")
+    _add_workers(ev)
     ev.add_argument("--no-torque-step", dest="torque_step", action="store_false",
                     help="skip the torque-step check after the matrix")
     ev.add_argument("--out", type=Path, default=Path("runs/evaluate"),
@@ -247,11 +256,7 @@ def _add_sweep(commands: argparse._SubParsersAction) -> None:
     sweep.add_argument("--out", type=Path, default=None,
                        help="output folder (default: runs/sweep-<sweep file name>); given "
                             "again, finished runs are kept")
-    sweep.add_argument("--workers", type=int, default=None,
-                       help="local worker processes (default: one per processor)")
-    sweep.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                       help="run on the Dask distributed cluster at ADDRESS (e.g. "
-                            "tcp://127.0.0.1:8786) instead of local workers")
+    _add_workers(sweep, scheduler=True)
     sweep.add_argument("--force", action="store_true",
                        help="discard the results of a different sweep found in --out")
     sweep.set_defaults(handler=_command("studies.sweep", "cmd_sweep"))
@@ -268,10 +273,7 @@ def _add_size(commands: argparse._SubParsersAction) -> None:
     size.add_argument("size", help="size file (TOML: [size], [fixed], [[axis]])")
     size.add_argument("--out", type=Path, default=None,
                       help="output folder (default: runs/size-<size file name>)")
-    size.add_argument("--workers", type=int, default=None,
-                      help="local worker processes (default: one per processor)")
-    size.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                      help="run on the Dask distributed cluster at ADDRESS")
+    _add_workers(size, scheduler=True)
     size.add_argument("--force", action="store_true",
                       help="discard the results of a different sizing found in --out")
     size.set_defaults(handler=_command("studies.size", "cmd_size"))
@@ -327,8 +329,7 @@ def _add_capability(commands: argparse._SubParsersAction) -> None:
     capability.add_argument("--usl", type=float, default=None, help="upper limit (Nm)")
     capability.add_argument("--seed", type=int, default=None,
                             help="campaign seed (default: the scenario's [run] seed)")
-    capability.add_argument("--workers", type=int, default=None,
-                            help="local worker processes (default: one per processor)")
+    _add_workers(capability)
     capability.add_argument("--out", type=Path, default=None,
                             help="output folder (default: runs/capability-<scenario name>); "
                                  "given again, finished tightenings are kept")
