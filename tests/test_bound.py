@@ -387,3 +387,19 @@ def test_unknown_tool_figure_does_not_need_the_whole_lead(bench, monkeypatch) ->
     whole = B.bench_bound(noisy, "unknown_tool", end_s=end).solution.max_error
     assert short <= whole + 1e-7
     assert short == pytest.approx(whole, rel=1e-3)
+
+
+def test_a_figure_whose_window_starts_after_snug_reports_no_error_before_it(bench) -> None:
+    """On the default bench at 10 kHz the worst jump of the unknown-tool figure is the end of
+    the first stop, whose LP starts after snug: its error before snug is none (null in the
+    JSON, '-' in the summary), not a crash; the other figures start before snug and have one."""
+    from jointsim.studies import bound as B
+
+    noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    figure = B.bench_bound(noisy, "unknown_tool", end_s=B.figure_end_s(noisy, "unknown_tool"))
+    assert figure.window_start_s > figure.snug_s
+    assert figure.max_error_before_snug_Nm() is None
+    assert figure.as_json()["max_error_before_snug_Nm"] is None
+    assert "its error before snug - Nm" in figure.summary()
+    causal = B.bench_bound(noisy, "causal", end_s=B.figure_end_s(noisy, "causal"))
+    assert causal.max_error_before_snug_Nm() > 0.0

@@ -58,6 +58,10 @@ from jointsim.tools.profile import SpeedProfile
 if TYPE_CHECKING:
     import argparse
 
+DETECTION_SIGMA = 3.0
+"""The distance, in standard deviations of the sensor noise, at which the unknown-tool figure's
+controller tells a jump from its absence: a test that decides there is still wrong in 7 % of
+cases (Phi(-3/2)), so a controller that must be right in every run needs more."""
 FIGURES = {
     "window": "every physics step of the window (before snug, after it, standstills)",
     "causal": "every step of the window, for a controller that cannot tell before snug whether "
@@ -66,7 +70,7 @@ FIGURES = {
     "unknown_tool": "every step of the window, for a controller that learns of each jump of the "
                     "tool's acceleration only from its sensors: the same voltages for the real "
                     "motion and for one whose jump comes later, until the two are told apart "
-                    "at 3 standard deviations of the sensor noise (DETECTION_SIGMA)",
+                    f"at {DETECTION_SIGMA:g} standard deviations of the sensor noise",
 }
 """What each figure bounds: the max error over these steps."""
 METHODS = ("highs", "highs-ipm", "highs-ds")
@@ -80,10 +84,6 @@ LEAD_S = 0.02
 UNANTICIPATED = ("causal", "unknown_tool")
 """The figures of a controller that does not know the future; their window ends with the
 CAUSAL_UNTIL segment."""
-DETECTION_SIGMA = 3.0
-"""The distance, in standard deviations of the sensor noise, at which the unknown-tool figure's
-controller tells a jump from its absence: a test that decides there is still wrong in 7 % of
-cases (Phi(-3/2)), so a controller that must be right in every run needs more."""
 LATER_BY_S = 2e-3
 """How much later the alternative motion's jump comes (s): longer than any detection."""
 TAIL_S = 3e-3
@@ -99,9 +99,9 @@ class TrackingProblem:
 
     The error at step k is output_row @ x[k] + offset[k] (offset: the part that does not depend on
     x, e.g. minus the reference); it is bounded where `counted` is true. x_init: the state at k = 0
-    (None: free, the LP chooses it, the same for both references; a relaxation, so the result
-    stays a lower bound)
-    (a control instant); v_max_V: the voltage limit. n must be a whole number of periods.
+    (a control instant; None: free, the LP chooses it, the same for both references, a
+    relaxation, so the result stays a lower bound); v_max_V: the voltage limit. n must be a
+    whole number of periods.
 
     alternative_offset: a second reference a causal controller cannot tell from the first during
     the first `shared_periods` periods; the LP then gives both the same voltages there and bounds
@@ -289,20 +289,24 @@ class BenchBound:
     def anticipation(self) -> bool:
         return self.figure not in UNANTICIPATED
 
-    def max_error_before_snug_Nm(self) -> float:
-        """The optimal sequence's max |error| before snug (Nm)."""
+    def max_error_before_snug_Nm(self) -> float | None:
+        """The optimal sequence's max |error| before snug (Nm); None for a window that starts
+        after snug (an unknown-tool figure whose worst jump is a later one)."""
         times = self.window_start_s + np.arange(len(self.solution.error)) / (
             self.control_rate_Hz * self.substeps)
-        return float(np.abs(self.solution.error[times < self.snug_s]).max())
+        before = self.solution.error[times < self.snug_s]
+        return float(np.abs(before).max()) if before.size else None
 
     def summary(self) -> str:
         """One line: the figure, the bound and the LP's size."""
         s = self.solution
         knows = "with anticipation" if self.anticipation else "without anticipation"
+        before = self.max_error_before_snug_Nm()
         return (f"  {knows:20s} {self.figure:10s}: max |T_m - T_ideal| >= "
                 f"{s.max_error:.3f} Nm over {self.window_start_s:.4f}-{self.window_end_s:.4f} s"
                 f"   (its error before snug "
-                f"{self.max_error_before_snug_Nm():.3f} Nm; bounds {FIGURES[self.figure]}; "
+                f"{'-' if before is None else f'{before:.3f}'} Nm; bounds "
+                f"{FIGURES[self.figure]}; "
                 f"LP {s.n_variables} variables, {s.solve_s:.1f} s)" + self._jumps_told())
 
     def _jumps_told(self) -> str:
@@ -485,21 +489,21 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
     which steps' error is bounded; voltage_limit_V: the drivetrain's unless given."""
     profile = bench.profile
     end_s = profile.segment("final stop").end_s if end_s is None else end_s
+    if figure == "unknown_tool":
+        longer = min(end_s + LATER_BY_S + TAIL_S, profile.duration_s)
+        return unknown_tool_bound(_window(bench, lead_s, longer, voltage_limit_V), end_s)
     window = _window(bench, lead_s, end_s, voltage_limit_V)
-    forcing, offset, _ = window.reference(profile)
+    forcing, offset, angle = window.reference(profile)
     if figure == "window":
         return _solve(window, figure, forcing, offset)
     if figure == "causal":
-        angle, _, accel = profile.sample(window.times)
+        _, _, accel = profile.sample(window.times)
         flat = ideal_torque(bench.law, bench.screw_inertia_kgm2,
                             np.minimum(angle, bench.law.snug_angle_rad), accel)
         alternative = (forcing, window.spring_tool_Nm_per_rad * angle - flat,
                        np.ones(len(angle), bool))
         return _solve(window, figure, forcing, offset, alternative,
                       profile.segment("snug slowdown").end_s)
-    if figure == "unknown_tool":
-        longer = min(end_s + LATER_BY_S + TAIL_S, profile.duration_s)
-        return unknown_tool_bound(_window(bench, lead_s, longer, voltage_limit_V), end_s)
     raise ValueError(f"unknown figure {figure!r}; choose among {', '.join(FIGURES)}")
 
 
@@ -572,11 +576,11 @@ def told_apart_at(window: _Window, first: tuple[np.ndarray, np.ndarray],
     difference = np.zeros(len(window.phi))
     distance = 0.0
     scale = np.array([1.0, 1.0, 1.0 + abs(tool_coef)])
+    exact = sigma == 0.0
     for k in range(window.k1 - window.k0):
         if k % s == 0:
             seen = rows @ difference
             seen[2] += tool_coef * (first[1][k] - second[1][k])
-            exact = sigma == 0.0
             if np.any(np.abs(seen[exact]) > 1e-12 * scale[exact]):
                 return float(window.times[k])
             distance += float(np.sum((seen[~exact] / sigma[~exact])**2))
@@ -599,6 +603,8 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
     profile = window.bench.profile
     worst, jumps = None, []
     forcing, offset, angle = window.reference(profile)
+    period = window.bench.run.timestep_s * window.substeps
+    delay = window.bench.run.delay_samples * period
     for index, jump in tool_jumps(profile, window.k0 * window.bench.run.timestep_s, end_s):
         alternative = later_jump(profile, index, LATER_BY_S)
         forcing_b, offset_b, angle_b = window.reference(alternative)
@@ -608,8 +614,6 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
         short = window.started_at(jump.time_s - JUMP_LEAD_S).ended_at(
             min(told, jump.time_s + LATER_BY_S) + TAIL_S)
         steps = slice(short.k0 - window.k0, short.k1 - window.k0)
-        period = window.bench.run.timestep_s * window.substeps
-        delay = window.bench.run.delay_samples * period
         counted = short.times <= told + delay + 1e-12
         bound = _solve(short, "unknown_tool", forcing[steps], offset[steps],
                        (forcing_b[steps], offset_b[steps], counted), told - 1e-9)
