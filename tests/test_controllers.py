@@ -309,3 +309,57 @@ def test_lqg_runs_on_quantised_sensors_and_sees_only_quantised_values():
     assert result.metrics["status"] == "completed"
     # Quantisation at these steps is far below the default noise: R1 still holds.
     assert result.metrics["max_torque_error_after_snug_Nm"] < 0.5
+
+
+def _time_to_half(t: np.ndarray, estimate: np.ndarray, jump: float, after_s: float) -> float:
+    """How long after `after_s` the estimate first covers half of a `jump` from zero (s)."""
+    past_half = (t >= after_s) & (estimate / jump > 0.5)
+    return float(t[np.flatnonzero(past_half)[0]] - after_s)
+
+
+def test_feedforward_filter_follows_the_tool_acceleration_faster_than_the_estimator():
+    scenario = load_scenario(None, ['controller.name="lqg"', "sensors.noise=false",
+                                    'run.engine="exact"', *SHORT])
+    result = run_scenario(scenario)
+    trace, profile = result.trace, result.bench.profile
+    c = trace.control
+    t = c["time_s"]
+    slowdown = profile.segment("snug slowdown")
+    jump = slowdown.accel_rad_s2
+    assert jump < -1000.0
+    fast = _time_to_half(t, c["feedforward_tool_accel_rad_s2"], jump, slowdown.start_s)
+    slow = _time_to_half(t, c["estimated_tool_accel_rad_s2"], jump, slowdown.start_s)
+    assert fast < 0.3e-3 and slow > 1.5 * fast
+    # The decay of the tool model biases both towards zero; the faster filter less.
+    late = (t > slowdown.start_s + 2e-3) & (t < slowdown.end_s)
+    assert np.all(np.abs(c["feedforward_tool_accel_rad_s2"][late] / jump - 1.0) < 0.2)
+    assert np.all(np.abs(c["estimated_tool_accel_rad_s2"][late] / jump - 1.0) > 0.2)
+    # Both are estimates of the same tool: on the rundown plateau both see it at rest.
+    rundown = profile.segment("rundown")
+    plateau = (t > rundown.start_s + 0.5 * rundown.duration_s) & (t < rundown.end_s)
+    assert np.max(np.abs(c["feedforward_tool_accel_rad_s2"][plateau])) < 1.0
+
+
+def test_feedforward_filter_of_the_estimators_jerk_density_is_the_estimator():
+    sets = ['controller.name="lqg"', 'run.engine="exact"', *SHORT]
+    traces = [run_scenario(load_scenario(None, [*sets, setting])).trace for setting in
+              ("controller.lqg.feedforward_jerk_psd=0.0",
+               f"controller.lqg.feedforward_jerk_psd={LQGParams().tool_jerk_psd}")]
+    np.testing.assert_array_equal(traces[0].fine["voltage_V"], traces[1].fine["voltage_V"])
+    own = traces[1].control
+    np.testing.assert_array_equal(own["feedforward_tool_accel_rad_s2"],
+                                  own["estimated_tool_accel_rad_s2"])
+
+
+def test_feedforward_filter_lowers_the_error_at_10_khz_with_the_delay():
+    sets = ['controller.name="lqg"', 'run.engine="exact"', "run.control_rate_Hz=10000.0"]
+    worst = []
+    for psd in (0.0, LQGParams().feedforward_jerk_psd):
+        errors = []
+        for seed in (0, 1):
+            metrics = run_scenario(load_scenario(None, [
+                *sets, f"run.seed={seed}", f"controller.lqg.feedforward_jerk_psd={psd}"])).metrics
+            errors += [metrics["max_torque_error_before_snug_Nm"],
+                       metrics["max_torque_error_after_snug_Nm"]]
+        worst.append(max(errors))
+    assert worst[1] < 0.9 * worst[0]

@@ -1,5 +1,6 @@
 """lqg on the full linear chain, and `jointsim design` (issue 11)."""
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -190,3 +191,15 @@ def test_check_verdict_follows_the_bound():
         {"figure": "window", "anticipation": True, "bound_Nm": 1.2 * limit},))
     assert not beyond.feasible
     assert "no controller can meet R1 on this bench" in format_report(beyond)
+
+
+def test_a_parameter_that_is_zero_in_the_start_is_not_searched():
+    """The search runs in logarithms: a random-walk tool model (decay 0) or a feedforward
+    without a filter of its own (0) is kept, not a crash in log(0)."""
+    start = LQGParams(tool_accel_decay_per_s=0.0, feedforward_jerk_psd=0.0)
+    names = design.searched_names(start)
+    assert "tool_accel_decay_per_s" not in names and "feedforward_jerk_psd" not in names
+    assert set(design.searched_names(LQGParams())) == set(design.SEARCHED)
+    problem = design.Problem({}, {}, [], names)
+    logs = np.array([math.log(getattr(start, name)) for name in names])
+    assert problem.params(start, logs) == start

@@ -18,6 +18,18 @@ tendons' stiffness and damping, the transducer where it is; the feedforward keep
 inertia and the rotor-to-tool stiffness. One kernel runs both: the other joints are extra states
 after the seven of the two-mass estimate.
 
+The feedforward's tool acceleration has a Kalman filter of its own: the same model with a
+much larger tool jerk density (`feedforward_jerk_psd`), fed the same measurements and voltage.
+The feedback needs a quiet estimate, since its gains put estimation noise straight into the
+voltage. The feedforward can take a noisy one: its noise reaches the spring torque only
+through the rotor's inertia, which attenuates it above the rotor-spring resonance (126 Hz on
+the default bench). So the motor follows each jump of the tool's acceleration (the corners of
+the profile) sooner: noise-free it covers half of the default slow-down in 0.27 ms, the
+estimator's own in 0.5 ms. On the default bench (`jointsim evaluate`, worst of
+noise seeds and model-error corners, before or after snug) at 10 kHz with the delay the worst
+error falls from 0.77 to 0.73 Nm, at 20 kHz from 0.55 to 0.46 Nm (README: lqg's feedforward
+filter, also for the choice of its jerk density).
+
 The estimator is the 7-state Kalman filter of `observer.bench_model`. Its fictitious voltage
 process noise (`voltage_psd`) is loop-transfer recovery at the plant input: it brings the LQG's
 robustness to input gain errors (J_m, k_m off) back towards the LQ's. With a one-sample delay the
@@ -70,7 +82,9 @@ class LQGParams:
     """The `[controller.lqg]` section: LQ weights as tolerated errors, estimator noise levels.
 
     Defaults from `scripts/tune_controllers.py` (weights, jerk density and decay searched; the
-    rest physical: the default sensor noise, a 5 Nm error clamp, a 10 mrad kink blend)."""
+    rest physical: the default sensor noise, a 5 Nm error clamp, a 10 mrad kink blend); the
+    feedforward filter's jerk density from a scan of the evaluation matrix (hard and soft
+    joint, 10 and 20 kHz, delay 0 and 1, noise seeds and model-error corners)."""
 
     weight_current_A: float = param(10.0, unit="A", lo=0.0, lo_open=True, hi=1e6,
                                     doc="LQ: tolerated current tracking error")
@@ -90,6 +104,11 @@ class LQGParams:
     tool_accel_decay_per_s: float = param(1000.0, unit="1/s", lo=0.0, hi=1e6,
                                           doc="estimator: 1/tau of the tool acceleration's "
                                               "return to zero (0: random walk)")
+    feedforward_jerk_psd: float = param(2e11, unit="(rad/s^3)^2/Hz", lo=0.0, hi=1e20,
+                                        doc="the feedforward's tool filter: the tool's jerk "
+                                            "density of a second, faster Kalman filter whose "
+                                            "tool acceleration the feedforward uses (0: the "
+                                            "estimator's own)")
     disturbance_psd: float = param(1e2, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
                                    doc="estimator: spectral density of the torque disturbance rate")
     voltage_psd: float = param(1e2, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
@@ -244,21 +263,26 @@ def preview_gains(problem: LQProblem, weight_torque_Nm: float, steps: int) -> np
 
 # Kernel parameters: [k_0 (the rotor-to-tool stiffness: k_s on a two-mass bench), J_s,
 # period s, delay samples, J, b, K, R, L, v_max, error limit Nm, n_x (estimator states),
-# n_o (bench joints other than the rotor), LQ gain (5 + 2 n_o), Kalman filter form (n_x states,
-# 3 outputs), smoothed law form, schedule form, the other joints' static shape (n_o), their
-# rest offsets (n_o), the preview block (`previewed`; [0]: none)];
-# state: [estimate (n_x), torque integral, feedback voltage, command in the drive, started].
-_STATES, _OTHERS, _GAIN = 11, 12, 13
+# n_o (bench joints other than the rotor), 1 if the feedforward has its own filter else 0,
+# LQ gain (5 + 2 n_o), Kalman filter form (n_x states, 3 outputs), the feedforward's filter
+# form (the same size), smoothed law form, schedule form, the other joints' static shape (n_o),
+# their rest offsets (n_o), the preview block (`previewed`; [0]: none)];
+# state: [estimate (n_x), torque integral, feedback voltage, command in the drive, started,
+# the feedforward filter's estimate (n_x)].
+_STATES, _OTHERS, _SEPARATE, _GAIN = 11, 12, 13, 14
 
 
 @jit()
-def _layout(n_x: int, n_o: int) -> tuple[int, int, int, int, int, int]:
-    """(filter, smoothed law, schedule, shape, offsets, end) offsets in the kernel parameters."""
+def _layout(n_x: int, n_o: int) -> tuple[int, int, int, int, int, int, int]:
+    """(filter, feedforward filter, smoothed law, schedule, shape, offsets, end) offsets in the
+    kernel parameters."""
     filter_at = _GAIN + 5 + 2 * n_o
-    smooth_at = filter_at + n_x * n_x + n_x + 6 * n_x  # kalman_form_size(n_x, 3)
+    feedforward_at = filter_at + n_x * n_x + n_x + 6 * n_x  # kalman_form_size(n_x, 3)
+    smooth_at = feedforward_at + (feedforward_at - filter_at)
     schedule_at = smooth_at + SMOOTH_SIZE
     shape_at = schedule_at + SCHEDULE_SIZE
-    return filter_at, smooth_at, schedule_at, shape_at, shape_at + n_o, shape_at + 2 * n_o
+    return (filter_at, feedforward_at, smooth_at, schedule_at, shape_at, shape_at + n_o,
+            shape_at + 2 * n_o)
 
 
 @jit()
@@ -293,15 +317,19 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     k_s, screw_inertia, period, delay = params[0], params[1], params[2], params[3]
     J, b, K, R, L, limit = params[4], params[5], params[6], params[7], params[8], params[9]
     n_x, n_o = int(params[_STATES]), int(params[_OTHERS])
-    filter_at, smooth_at, schedule_at, shape_at, offsets_at, end = _layout(n_x, n_o)
+    filter_at, feedforward_at, smooth_at, schedule_at, shape_at, offsets_at, end = \
+        _layout(n_x, n_o)
     gain = params[_GAIN:filter_at]
-    filter_form = params[filter_at:smooth_at]
+    filter_form = params[filter_at:feedforward_at]
+    feedforward_form = params[feedforward_at:smooth_at]
+    separate = params[_SEPARATE] != 0.0
     smooth = params[smooth_at:schedule_at]
     schedule = params[schedule_at:shape_at]
     shape, offsets = params[shape_at:offsets_at], params[offsets_at:end]
     integral, held, started = n_x, n_x + 2, n_x + 3
     time_s, current, angle, torque = measurement[0], measurement[1], measurement[2], measurement[4]
     x = state[:n_x]
+    x_ff = state[n_x + 4:2 * n_x + 4]  # the feedforward filter's estimate
     if state[started] == 0.0:
         x[:] = 0.0
         x[0], x[1], x[3] = current, angle, angle - torque / k_s
@@ -311,17 +339,25 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
         # command lands.
         state[held] = R * current
         state[started] = 1.0
-    kalman_correct(filter_form, n_x, 3, x, np.array([current, angle, torque]))
+        x_ff[:] = x
+    y = np.array([current, angle, torque])
+    kalman_correct(filter_form, n_x, 3, x, y)
+    if separate:
+        kalman_correct(feedforward_form, n_x, 3, x_ff, y)
     tool_angle, tool_speed, tool_accel, disturbance = x[3], x[4], x[5], x[6]  # at this instant
+    feedforward_accel_now = x_ff[5] if separate else tool_accel
     torque_now = (smoothed_derivatives(smooth, tool_angle)[0] + screw_inertia * tool_accel
                   + scheduled_torque(schedule, time_s))
     acting_time = time_s
     if delay != 0.0:
         kalman_predict(filter_form, n_x, x, state[held])
+        if separate:
+            kalman_predict(feedforward_form, n_x, x_ff, state[held])
         acting_time += period
     ahead = x  # where the command acts; x changes again only after its last use
+    accel_ff = x_ff[5] if separate else ahead[5]
     torque_r, rate_r, speed_r, accel_r, jerk_r = reference_values(
-        smooth, k_s, screw_inertia, ahead[3], ahead[4], ahead[5],
+        smooth, k_s, screw_inertia, ahead[3], ahead[4], accel_ff,
         scheduled_torque(schedule, acting_time))
     i_ff, di_ff = feedforward_current(J, b, K, torque_r, rate_r, speed_r, accel_r, jerk_r)
     i_ff -= ahead[6] / K
@@ -349,11 +385,14 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
         state[held] = command
     else:
         kalman_predict(filter_form, n_x, x, command)
+        if separate:
+            kalman_predict(feedforward_form, n_x, x_ff, command)
     # Telemetry at the measurement instant, so that it lines up with the trace.
     telemetry[0], telemetry[1] = tool_angle + torque_now / k_s, torque_now
     telemetry[2], telemetry[3] = tool_angle, tool_speed
     telemetry[4], telemetry[5] = tool_accel, disturbance
     telemetry[6], telemetry[7] = v_ff, state[integral]
+    telemetry[8] = feedforward_accel_now
     return command
 
 
@@ -361,7 +400,8 @@ class LQGController(KernelController):
     telemetry_keys = ("reference_motor_angle_rad", "reference_torque_Nm",
                       "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
                       "estimated_tool_accel_rad_s2", "estimated_disturbance_Nm",
-                      "feedforward_voltage_V", "torque_integral_Nms")
+                      "feedforward_voltage_V", "torque_integral_Nms",
+                      "feedforward_tool_accel_rad_s2")
 
     def __init__(self, context: DesignContext, params: LQGParams):
         super().__init__(context)
@@ -372,41 +412,52 @@ class LQGController(KernelController):
                                                             lumped_only=self.full_model)
         _, schedule = context.compiled_forms()
         law = SmoothedLaw(context.law, p.kink_smoothing_rad)
-        noise = (p.tool_jerk_psd, p.disturbance_psd, p.voltage_psd, p.current_noise_A**2,
+        noise = (p.disturbance_psd, p.voltage_psd, p.current_noise_A**2,
                  p.angle_noise_rad**2, p.torque_noise_Nm**2, p.tool_accel_decay_per_s)
+        separate = p.feedforward_jerk_psd > 0.0
         if self.full_model:
             full = chain.model(context.plant)
             twist = full.static_twist_per_Nm()
             stiffness = 1.0 / twist[0]
             shape, offsets = twist[1:] / twist[0], twist[0] - twist[1:]
-            model = chain_bench_model(full, *noise)
+            models = [chain_bench_model(full, jerk, *noise)
+                      for jerk in (p.tool_jerk_psd, p.feedforward_jerk_psd)]
             problem = chain_lq_problem(full, p, context.period_s)
         else:
             stiffness, shape, offsets = plant.spring_Nm_per_rad, np.zeros(0), np.zeros(0)
-            model = bench_model(plant, *noise)
+            models = [bench_model(plant, jerk, *noise)
+                      for jerk in (p.tool_jerk_psd, p.feedforward_jerk_psd)]
             problem = lq_problem(plant, p, context.period_s)
-        self.estimator_states = n_x = model.A.shape[0]
-        estimator = design_estimator(model, context.period_s)
+        self.estimator_states = n_x = models[0].A.shape[0]
+        # Without a filter of its own the feedforward's form is the estimator's, never read.
+        forms = [kalman_form(design_estimator(model, context.period_s))
+                 for model in models[:2 if separate else 1]]
         kernel_params = np.concatenate([
             [stiffness, context.screw_inertia_kgm2, context.period_s,
              context.delay_samples, plant.inertia_kgm2, plant.damping_Nms_per_rad,
              plant.torque_constant_Nm_per_A, plant.resistance_ohm, plant.inductance_H,
-             plant.voltage_limit_V, p.error_limit_Nm, n_x, len(shape)],
-            problem.gain(), kalman_form(estimator), law.form, schedule, shape, offsets,
+             plant.voltage_limit_V, p.error_limit_Nm, n_x, len(shape), float(separate)],
+            problem.gain(), forms[0], forms[-1], law.form, schedule, shape, offsets,
             self.preview_block(problem)])
-        self.set_kernel(ControllerKernel(lqg_update, kernel_params, np.zeros(n_x + 4)))
+        self.set_kernel(ControllerKernel(lqg_update, kernel_params, np.zeros(2 * n_x + 4)))
 
     def preview_block(self, problem: LQProblem) -> np.ndarray:
         """The kernel's preview parameters (`previewed`): none for lqg."""
         return np.zeros(1)
 
-    def state_vector(self) -> np.ndarray:
-        # The command in the drive is state only with a computation delay.
+    def _state_slots(self) -> np.ndarray:
+        """Where the state is in the kernel's state array: the estimate, the integral, the
+        feedback voltage, the command in the drive (state only with a computation delay) and
+        the feedforward filter's estimate (only where it has its own)."""
         n_x = self.estimator_states
-        return self.state[:n_x + 2 + (1 if self.context.delay_samples else 0)].copy()
+        slots = list(range(n_x + 2 + (1 if self.context.delay_samples else 0)))
+        if self.params.feedforward_jerk_psd > 0.0:
+            slots += range(n_x + 4, 2 * n_x + 4)
+        return np.array(slots)
+
+    def state_vector(self) -> np.ndarray:
+        return self.state[self._state_slots()].copy()
 
     def set_state_vector(self, state: np.ndarray) -> None:
-        n_x = self.estimator_states
-        count = n_x + 2 + (1 if self.context.delay_samples else 0)
-        self.state[:count] = state[:count]
-        self.state[n_x + 3] = 1.0
+        self.state[self._state_slots()] = state
+        self.state[self.estimator_states + 3] = 1.0

@@ -73,10 +73,13 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "weight_voltage_step_V": (1.0, 1e4),
     "tool_jerk_psd": (1e6, 1e13),
     "tool_accel_decay_per_s": (1.0, 1e5),
+    "feedforward_jerk_psd": (1e8, 1e15),
     "voltage_psd": (1e-2, 1e6),
     "kink_smoothing_rad": (1e-4, 0.1),
 }
-"""The lqg parameters searched and the range (their units) each is kept in."""
+"""The lqg parameters searched and the range (their units) each is kept in. One that is 0 in
+the starting weights (a random-walk tool model, no feedforward filter of its own) is a choice of
+structure, kept as it is (`searched_names`)."""
 
 FAILED_SCORE_NM = 10.0
 """The least score of a case that diverged or failed (Nm)."""
@@ -112,6 +115,12 @@ class Problem:
             # 9 significant digits: the start comes back as itself, the TOML stays readable
             values[name] = float(f"{np.clip(math.exp(float(log)), lo, hi):.9g}")
         return replace(start, **values)
+
+
+def searched_names(start: LQGParams) -> tuple[str, ...]:
+    """The SEARCHED parameters the search varies from `start`: those not 0 there (it searches
+    logarithms)."""
+    return tuple(name for name in SEARCHED if getattr(start, name) > 0.0)
 
 
 def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Sequence[str]
@@ -347,11 +356,13 @@ def cmd_design(args: argparse.Namespace) -> int:
     say(f"jointsim design: lqg for {run_label(probe)} (drivetrain {probe.drivetrain.name}, "
         f"delay {probe.run.delay_samples} sample)")
     profiles = [name.strip() for name in args.profiles.split(",") if name.strip()]
+    searched = searched_names(start)
     problem, corner_rows = build_problem(source, user, args.seeds, args.corners, start,
-                                         tuple(SEARCHED), say, profiles)
+                                         searched, say, profiles)
     engine = problem.scenarios["scenario"].run.engine
+    kept = [name for name in SEARCHED if name not in searched]
     say(f"  {len(problem.cases)} cases per design on the {engine} engine; searching "
-        f"{', '.join(SEARCHED)}")
+        f"{', '.join(searched)}" + (f" ({', '.join(kept)}: 0, kept)" if kept else ""))
     _, history = design(problem, start, args.evaluations, say)
     every = problem.cases + [DesignCase("scenario", probe.run.seed, corner_label(c))
                              for c in CORNERS]
