@@ -273,7 +273,7 @@ def test_told_apart_matches_an_independent_integration(bench) -> None:
     scenario, quiet = bench
     b = replace(quiet, sensors=build_bench(load_scenario(None, [
         "run.control_rate_Hz=10000", "run.engine=exact"])).sensors)
-    end = b.profile.segment(B.CAUSAL_UNTIL).end_s
+    end = b.profile.segment(B.REPORTED_UNTIL).end_s
     window = B._window(b, B.LEAD_S, end, None)
     forcing, _, angle = window.reference(b.profile)
     settings = b.sensors.settings
@@ -396,10 +396,24 @@ def test_a_figure_whose_window_starts_after_snug_reports_no_error_before_it(benc
     from jointsim.studies import bound as B
 
     noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
-    figure = B.bench_bound(noisy, "unknown_tool", end_s=B.figure_end_s(noisy, "unknown_tool"))
+    figure = B.bench_bound(noisy, "unknown_tool", end_s=B.figure_end_s(noisy))
     assert figure.window_start_s > figure.snug_s
     assert figure.max_error_before_snug_Nm() is None
     assert figure.as_json()["max_error_before_snug_Nm"] is None
     assert "its error before snug - Nm" in figure.summary()
-    causal = B.bench_bound(noisy, "causal", end_s=B.figure_end_s(noisy, "causal"))
+    causal = B.bench_bound(noisy, "causal", end_s=B.figure_end_s(noisy))
     assert causal.max_error_before_snug_Nm() > 0.0
+
+
+def test_the_reported_window_figure_is_the_whole_windows_on_the_default_bench():
+    """jointsim reports every figure to the end of the first stop (REPORTED_UNTIL): a lower
+    bound of the figure over the whole R1 window, and on the default bench the same, because
+    it binds at the snug kink."""
+    from jointsim.studies import bound as B
+
+    b = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    whole = B.bench_bound(b, "window").solution.max_error
+    reported = B.bench_bound(b, "window", end_s=B.figure_end_s(b)).solution.max_error
+    assert B.figure_end_s(b) < b.profile.segment("final stop").end_s
+    assert reported <= whole + 1e-9
+    assert reported == pytest.approx(whole, rel=1e-6)

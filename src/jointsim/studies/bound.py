@@ -31,9 +31,10 @@ the state at every control instant, and t:
 
 with the states inside a period written through x[j] and v[j] (so the error is bounded at every
 physics step, as the metrics measure it). The window runs from `lead_s` before snug (rounded down
-to a control instant) to the end of the final stop; it starts in the state of exact tracking
+to a control instant) to end_s (the end of the final stop unless given; jointsim reports every
+figure to the end of the first stop, REPORTED_UNTIL); it starts in the state of exact tracking
 there: the bench turning with the tool at its constant speed, the spring giving T_ideal, the
-current and voltage that hold it. Errors before snug are not bounded (R0 is not part of it).
+current and voltage that hold it. Every physics step of the window is bounded, before snug too.
 Solved by HiGHS (scipy.optimize.linprog) on sparse constraints.
 """
 
@@ -76,14 +77,16 @@ FIGURES = {
 METHODS = ("highs", "highs-ipm", "highs-ds")
 """scipy's HiGHS, which picks dual simplex or interior point itself; where it stops without a
 status (badly scaled chains, stiff meshes) its interior point, then its dual simplex alone."""
-CAUSAL_UNTIL = "first stop"
-"""The CLI's causal figure ends with this segment: its LP has two references and costs more, and
-the snug kink is where the bound binds; a shorter window only lowers the bound."""
+REPORTED_UNTIL = "first stop"
+"""Every figure jointsim reports (`bench_figures`: bound, check, design, the drivetrain
+comparison) ends with this segment. The snug kink and the jumps around it are where the figures
+bind, and a shorter window only lowers a bound. On the default bench the window figure to the
+end of the final stop is the same to 1e-10 and 40 times slower, on the soft joint's 1.7 s second
+stage minutes slower (tests/test_bound.py)."""
 LEAD_S = 0.02
 """Default time the window starts before snug (s)."""
 UNANTICIPATED = ("causal", "unknown_tool")
-"""The figures of a controller that does not know the future; their window ends with the
-CAUSAL_UNTIL segment."""
+"""The figures of a controller that does not know the future."""
 LATER_BY_S = 2e-3
 """How much later the alternative motion's jump comes (s): longer than any detection."""
 TAIL_S = 3e-3
@@ -469,17 +472,15 @@ def _solve(window: _Window, figure: str, forcing: np.ndarray, offset: np.ndarray
                       voltage_limit_V=window.v_max_V)
 
 
-def figure_end_s(bench: Bench, figure: str) -> float | None:
-    """Where a figure's window ends as jointsim reports it: with the CAUSAL_UNTIL segment for
-    the figures without anticipation (their LPs have two references and cost more; the snug
-    kink and the jumps around it are where they bind), otherwise the end of the final stop."""
-    return bench.profile.segment(CAUSAL_UNTIL).end_s if figure in UNANTICIPATED else None
+def figure_end_s(bench: Bench) -> float:
+    """Where the figures' windows end as jointsim reports them: with the REPORTED_UNTIL
+    segment."""
+    return bench.profile.segment(REPORTED_UNTIL).end_s
 
 
 def bench_figures(bench: Bench, lead_s: float = LEAD_S) -> list[BenchBound]:
     """Every figure of FIGURES, each over its window (`figure_end_s`)."""
-    return [bench_bound(bench, figure, lead_s, figure_end_s(bench, figure))
-            for figure in FIGURES]
+    return [bench_bound(bench, figure, lead_s, figure_end_s(bench)) for figure in FIGURES]
 
 
 def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
@@ -643,8 +644,8 @@ def cmd_bound(args: argparse.Namespace) -> int:
           f"{bench.run.delay_samples} sample)")
     print(f"  window {window.window_start_s:.4f}-{window.window_end_s:.4f} s: "
           f"{(window.snug_s - window.window_start_s) * 1e3:.1f} ms before snug "
-          f"({window.snug_s:.4f} s) to the end of the final stop (without anticipation: of the "
-          f"{CAUSAL_UNTIL}, a lower bound of the whole window's), starting in exact tracking")
+          f"({window.snug_s:.4f} s) to the end of the {REPORTED_UNTIL} (a lower bound of the "
+          f"whole R1 window's), starting in exact tracking")
     for bound in bounds:
         print(bound.summary())
     if args.out is not None:

@@ -523,11 +523,11 @@ def _bound(task: Task) -> dict[str, Any]:
     """The causal physical bound of the case's bench (no noise: the bound is on the motor).
     HiGHS fails on some windows ('Not Set'); then the CLI's window (to the end of the first
     stop) is tried, and if that fails too the row says so and keeps its run."""
-    from jointsim.studies.bound import CAUSAL_UNTIL, LEAD_S, bench_bound
+    from jointsim.studies.bound import LEAD_S, REPORTED_UNTIL, bench_bound
 
     scenario, bench = _build(task, "exact")
     ends = (bench.profile.segment("snug slowdown").end_s + task.bound_after_snug_s,
-            bench.profile.segment(CAUSAL_UNTIL).end_s)
+            bench.profile.segment(REPORTED_UNTIL).end_s)
     started = time.perf_counter()
     message = ""
     for end in ends:
