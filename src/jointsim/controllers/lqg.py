@@ -27,8 +27,8 @@ the default bench). So the motor follows each jump of the tool's acceleration (t
 the profile) sooner: noise-free it covers half of the default slow-down in 0.27 ms, the
 estimator's own in 0.5 ms. On the default bench (`jointsim evaluate`, worst of
 noise seeds and model-error corners, before or after snug) at 10 kHz with the delay the worst
-error falls from 0.77 to 0.73 Nm, at 20 kHz from 0.55 to 0.46 Nm (README: lqg's feedforward
-filter, also for the choice of its jerk density).
+error falls from 0.77 to 0.73 Nm, at 20 kHz from 0.55 to 0.46 Nm (with the disturbance density
+of 1e2 it had then; README: lqg's feedforward filter, also for the choice of its jerk density).
 
 The estimator is the 7-state Kalman filter of `observer.bench_model`. Its fictitious voltage
 process noise (`voltage_psd`) is loop-transfer recovery at the plant input: it brings the LQG's
@@ -83,8 +83,9 @@ class LQGParams:
 
     Defaults from `scripts/tune_controllers.py` (weights, jerk density and decay searched; the
     rest physical: the default sensor noise, a 5 Nm error clamp, a 10 mrad kink blend); the
-    feedforward filter's jerk density from a scan of the evaluation matrix (hard and soft
-    joint, 10 and 20 kHz, delay 0 and 1, noise seeds and model-error corners)."""
+    feedforward filter's jerk density and the disturbance's density from scans of the
+    evaluation matrix (hard and soft joint, 10 and 20 kHz, delay 0 and 1, noise seeds and
+    model-error corners; README: lqg's feedforward filter)."""
 
     weight_current_A: float = param(10.0, unit="A", lo=0.0, lo_open=True, hi=1e6,
                                     doc="LQ: tolerated current tracking error")
@@ -109,7 +110,7 @@ class LQGParams:
                                             "density of a second, faster Kalman filter whose "
                                             "tool acceleration the feedforward uses (0: the "
                                             "estimator's own)")
-    disturbance_psd: float = param(1e2, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
+    disturbance_psd: float = param(1e4, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
                                    doc="estimator: spectral density of the torque disturbance rate")
     voltage_psd: float = param(1e2, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
                                doc="estimator: spectral density of the circuit's voltage error")

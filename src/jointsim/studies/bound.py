@@ -81,8 +81,8 @@ REPORTED_UNTIL = "first stop"
 """Every figure jointsim reports (`bench_figures`: bound, check, design, the drivetrain
 comparison) ends with this segment. The snug kink and the jumps around it are where the figures
 bind, and a shorter window only lowers a bound. On the default bench the window figure to the
-end of the final stop is the same to 1e-10 and 40 times slower, on the soft joint's 1.7 s second
-stage minutes slower (tests/test_bound.py)."""
+end of the final stop is the same to 1e-10 (tests/test_bound.py) and 40 times slower; over the
+soft joint's 1.7 s second stage `jointsim bound` took more than 15 min against 30 s."""
 LEAD_S = 0.02
 """Default time the window starts before snug (s)."""
 UNANTICIPATED = ("causal", "unknown_tool")
