@@ -77,6 +77,10 @@ def test_map_cells_take_the_best_point_over_the_keys_off_the_map(tmp_path):
     cells = [line for line in text.splitlines() if line.lstrip().startswith("0.00")]
     assert len(cells) == 4 and not any("*" in line for line in cells)  # all above 0.4 Nm
     assert "0.640" in text and "0.690" in text  # the 20 kHz and 10 kHz best at (6e-4, 4e-3)
+    # No bound was computed: no panel's title announces one (the second's did, a cell's NaN
+    # bound having taken the name of the flag).
+    titles = [line for line in text.splitlines() if line.startswith("max |T_m")]
+    assert len(titles) == 2 and not any("[bound]" in line for line in titles)
 
 
 @pytest.mark.parametrize("head, text", [

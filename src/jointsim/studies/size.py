@@ -195,11 +195,11 @@ def text_map(xs: Sequence[Any], ys: Sequence[Any], panels: Sequence, map_keys: S
         for j, y in enumerate(ys):
             cells = []
             for i in range(len(xs)):
-                error, bound = fields["max_error_Nm"][j, i], fields["bound_Nm"][j, i]
+                error, cell_bound = fields["max_error_Nm"][j, i], fields["bound_Nm"][j, i]
                 mark = "*" if error <= (1 - margin) * limit_Nm else " "
                 text = "-" if not math.isfinite(error) else f"{error:.3f}{mark}"
-                if math.isfinite(bound):
-                    text += f"[{bound:.3f}]"
+                if math.isfinite(cell_bound):
+                    text += f"[{cell_bound:.3f}]"
                 cells.append(f"{text:>{width}}")
             lines.append(f"{y:>34.4g}" + "".join(cells))
     return "\n".join(lines)
