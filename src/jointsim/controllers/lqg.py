@@ -415,24 +415,22 @@ class LQGController(KernelController):
         law = SmoothedLaw(context.law, p.kink_smoothing_rad)
         noise = (p.disturbance_psd, p.voltage_psd, p.current_noise_A**2,
                  p.angle_noise_rad**2, p.torque_noise_Nm**2, p.tool_accel_decay_per_s)
-        separate = p.feedforward_jerk_psd > 0.0
+        self.separate_feedforward = separate = p.feedforward_jerk_psd > 0.0
+        jerks = (p.tool_jerk_psd, p.feedforward_jerk_psd) if separate else (p.tool_jerk_psd,)
         if self.full_model:
             full = chain.model(context.plant)
             twist = full.static_twist_per_Nm()
             stiffness = 1.0 / twist[0]
             shape, offsets = twist[1:] / twist[0], twist[0] - twist[1:]
-            models = [chain_bench_model(full, jerk, *noise)
-                      for jerk in (p.tool_jerk_psd, p.feedforward_jerk_psd)]
+            models = [chain_bench_model(full, jerk, *noise) for jerk in jerks]
             problem = chain_lq_problem(full, p, context.period_s)
         else:
             stiffness, shape, offsets = plant.spring_Nm_per_rad, np.zeros(0), np.zeros(0)
-            models = [bench_model(plant, jerk, *noise)
-                      for jerk in (p.tool_jerk_psd, p.feedforward_jerk_psd)]
+            models = [bench_model(plant, jerk, *noise) for jerk in jerks]
             problem = lq_problem(plant, p, context.period_s)
         self.estimator_states = n_x = models[0].A.shape[0]
         # Without a filter of its own the feedforward's form is the estimator's, never read.
-        forms = [kalman_form(design_estimator(model, context.period_s))
-                 for model in models[:2 if separate else 1]]
+        forms = [kalman_form(design_estimator(model, context.period_s)) for model in models]
         kernel_params = np.concatenate([
             [stiffness, context.screw_inertia_kgm2, context.period_s,
              context.delay_samples, plant.inertia_kgm2, plant.damping_Nms_per_rad,
@@ -452,7 +450,7 @@ class LQGController(KernelController):
         the feedforward filter's estimate (only where it has its own)."""
         n_x = self.estimator_states
         slots = list(range(n_x + 2 + (1 if self.context.delay_samples else 0)))
-        if self.params.feedforward_jerk_psd > 0.0:
+        if self.separate_feedforward:
             slots += range(n_x + 4, 2 * n_x + 4)
         return np.array(slots)
 

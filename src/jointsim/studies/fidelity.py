@@ -86,8 +86,6 @@ class Fidelity:
         return json_tree(asdict(self))
 
 
-
-
 def figures(record: ToolRecord) -> ToolFigures:
     """One run's figures from its tool record."""
     outcome = record.outcome
