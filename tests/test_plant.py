@@ -147,6 +147,25 @@ def test_a_failing_controller_keeps_the_partial_trace(monkeypatch, tmp_path):
     assert mujoco.get_mjcb_act_dyn() is None
 
 
+def test_a_controller_failing_at_its_first_sample_still_writes_the_run(monkeypatch, tmp_path):
+    import json
+
+    from jointsim.controllers.constant import ConstantController
+    from jointsim.io.runs import write_run
+
+    def explode(self, measurement):
+        raise ZeroDivisionError("division by zero")
+
+    monkeypatch.setattr(ConstantController, "update", explode)
+    result = run_scenario(load_scenario(overrides=OPEN_LOOP))
+    assert result.trace.status == "failed" and result.trace.sim_time_s < 1e-4
+    assert result.metrics["R1_pass"] is False and math.isnan(result.metrics["peak_voltage_V"])
+    write_run(result, tmp_path / "run")
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["status"] == "failed" and "division by zero" in metrics["message"]
+    assert (tmp_path / "run" / "run.rrd").stat().st_size > 0
+
+
 def test_unstable_gain_is_reported_as_divergence():
     result = run_scenario(load_scenario(overrides=[
         "controller.pid.kp_V_per_rad=5000.0", "controller.name=\"pid\""]))

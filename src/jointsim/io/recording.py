@@ -796,7 +796,7 @@ class RunRecorder:
                      static=True)
         self._log_peaks(trace)
         events = run_events(trace, self.bench.profile, self.final, self.v_max)
-        if not events:
+        if not events or trace.fine["time_s"].size == 0:  # a run that failed at its start
             return events
         times = np.array([e.time_s for e in events])
         self.rec.send_columns(self.path("events"), indexes=[_time_column(times)],
