@@ -88,11 +88,13 @@ def _rows(scenario, offsets, seed=1):
 
 def test_a_transducer_offset_moves_the_true_peak_torque_by_minus_itself():
     # the program shuts off when reading = true torque + offset reaches its target, so the
-    # true torque at shut-off (and the overshoot after it, the same motion) moves by -offset
+    # true torque at shut-off (and the overshoot after it, the same motion) moves by -offset;
+    # plus the difference of the bench's emulation errors at the two peaks (0.15-0.29 Nm each
+    # with lqg's jump detector, which acts on the shut-off's jump a sample sooner or later)
     scenario = load_scenario(PROGRAM_SCENARIO)
     base, low, high = _rows(scenario, [0.0, -1.5, 1.0])
-    assert low["peak_torque_Nm"] - base["peak_torque_Nm"] == pytest.approx(1.5, abs=0.05)
-    assert high["peak_torque_Nm"] - base["peak_torque_Nm"] == pytest.approx(-1.0, abs=0.05)
+    assert low["peak_torque_Nm"] - base["peak_torque_Nm"] == pytest.approx(1.5, abs=0.15)
+    assert high["peak_torque_Nm"] - base["peak_torque_Nm"] == pytest.approx(-1.0, abs=0.15)
     assert low["status"] == "completed" and base["program_result"] == "OK"
 
 

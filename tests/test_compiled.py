@@ -308,14 +308,17 @@ def test_a_chosen_numba_cache_dir_holds_the_compile_cache(tmp_path, monkeypatch)
 
 # ----------------------------------------------- the observer's loops against matrix products
 
-def _correct_by_matrices(form, n, p, x, y):
-    """x + M (y - C x), the Kalman correction by its definition with numpy's products."""
+def _correct_by_matrices(form, n, p, x, y, innovation):
+    """x + M (y - C x), the Kalman correction by its definition with numpy's products; returns
+    the innovation y - C x."""
     C = form[n * n + n:n * n + n + p * n].reshape(p, n)
     M = form[n * n + n + p * n:n * n + n + 2 * p * n].reshape(p, n).T
-    x += M @ (y - C @ x)
+    innovation[:p] = y - C @ x
+    x += M @ innovation[:p]
+    return innovation
 
 
-def _predict_by_matrices(form, n, x, u):
+def _predict_by_matrices(form, n, x, u, scratch):
     """Ad x + Bd u by its definition with numpy's products."""
     x[:] = form[:n * n].reshape(n, n) @ x + form[n * n:n * n + n] * u
 
@@ -329,12 +332,13 @@ def test_kalman_loops_equal_the_matrix_products(n, p):
         form = rng.normal(size=kalman_form_size(n, p))
         x, y, u = rng.normal(size=n), rng.normal(size=p), rng.normal()
         corrected, expected = x.copy(), x.copy()
-        kalman_correct(form, n, p, corrected, y)
-        _correct_by_matrices(form, n, p, expected, y)
+        innovation = kalman_correct(form, n, p, corrected, y, np.empty(n + p))[:p]
+        by_matrices = _correct_by_matrices(form, n, p, expected, y, np.empty(p))
+        np.testing.assert_allclose(innovation, by_matrices, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(corrected, expected, rtol=1e-13, atol=1e-13)
         predicted, expected = x.copy(), x.copy()
-        kalman_predict(form, n, predicted, u)
-        _predict_by_matrices(form, n, expected, u)
+        kalman_predict(form, n, predicted, u, np.empty(n))
+        _predict_by_matrices(form, n, expected, u, None)
         np.testing.assert_allclose(predicted, expected, rtol=1e-13, atol=1e-13)
 
 
@@ -348,9 +352,9 @@ def test_lqg_closed_loop_with_the_observer_as_matrix_products_agrees_within_1e9(
     controller = bench.controller
     calls = []
 
-    def predict(form, n, x, u):
+    def predict(form, n, x, u, scratch):
         calls.append(n)
-        _predict_by_matrices(form, n, x, u)
+        _predict_by_matrices(form, n, x, u, scratch)
 
     controller._update = compiled.python_twin(controller._kernel.update, {
         "kalman_correct": _correct_by_matrices, "kalman_predict": predict})

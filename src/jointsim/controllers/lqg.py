@@ -30,6 +30,14 @@ noise seeds and model-error corners, before or after snug) at 10 kHz with the de
 error falls from 0.77 to 0.73 Nm, at 20 kHz from 0.55 to 0.46 Nm (with the disturbance density
 of 1e2 it had then; README: lqg's feedforward filter, also for the choice of its jerk density).
 
+No linear filter tells a jump from noise within a fraction of a millisecond, so a third one,
+the tool-jump detector (`controllers/jumps.py`, `jump_*` parameters; `jump_sigma = 0` turns it
+off), tests its innovations for a step of the tool's acceleration and, where it finds one,
+corrects the estimator and the feedforward's filter for what the step did to them. Both then
+know of a jump some 0.5 ms after it happens (10 kHz), where the estimator alone would have
+followed half of it after a millisecond. Telemetry `tool_jump_correction_rad_s2` is the
+correction applied at each sample.
+
 The estimator is the 7-state Kalman filter of `observer.bench_model`. Its fictitious voltage
 process noise (`voltage_psd`) is loop-transfer recovery at the plant input: it brings the LQG's
 robustness to input gain errors (J_m, k_m off) back towards the LQ's. With a one-sample delay the
@@ -64,6 +72,13 @@ from jointsim.controllers.design import (
     reference_values,
     smoothed_derivatives,
     zoh,
+)
+from jointsim.controllers.jumps import (
+    jump_block,
+    jump_block_size,
+    jump_correct,
+    jump_memory_size,
+    jump_predict,
 )
 from jointsim.controllers.observer import (
     bench_model,
@@ -126,6 +141,34 @@ class LQGParams:
                                       "saturated overshoot")
     kink_smoothing_rad: float = param(1e-2, unit="rad", lo=0.0, hi=1.0,
                                       doc="half width of the smoothed snug kink in the reference")
+    jump_sigma: float = param(5.0, unit="standard deviations", lo=0.0, hi=100.0,
+                              doc="the tool-jump detector's threshold (controllers/jumps.py): "
+                                  "a jump of the tool's acceleration is declared, and the "
+                                  "estimates corrected for it, when its likelihood ratio on the "
+                                  "estimator's innovations passes this (0: no detector)")
+    jump_min_rad_s2: float = param(1000.0, unit="rad/s^2", lo=0.0, hi=1e9,
+                                   doc="the tool-jump detector: smaller jumps are left to the "
+                                       "linear estimator")
+    jump_window_s: float = param(2e-3, unit="s", lo=0.0, lo_open=True, hi=0.1,
+                                 doc="the tool-jump detector: how far back it looks for the "
+                                     "jump's instant")
+    jump_precision_rad_s2: float = param(700.0, unit="rad/s^2", lo=0.0, lo_open=True,
+                                         hi=1e9, doc="the tool-jump detector tests a jump only "
+                                                     "on enough innovations to size it to this "
+                                                     "(one standard deviation)")
+    jump_first_fraction: float = param(0.5, lo=0.0, lo_open=True, hi=1.0,
+                                       doc="the tool-jump detector: the share of a jump's "
+                                           "first estimate applied when it is found (the "
+                                           "rest comes as it is refined on the next samples)")
+    jump_filter_jerk_psd: float = param(1e6, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True,
+                                        hi=1e20, doc="the tool-jump detector's filter: the "
+                                                     "tool's jerk density")
+    jump_filter_disturbance_psd: float = param(1e2, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True,
+                                               hi=1e20, doc="the tool-jump detector's filter: "
+                                                            "the torque disturbance's")
+    jump_filter_voltage_psd: float = param(1.0, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
+                                           doc="the tool-jump detector's filter: the "
+                                               "circuit's voltage error's")
 
 
 @dataclass(frozen=True)
@@ -267,10 +310,12 @@ def preview_gains(problem: LQProblem, weight_torque_Nm: float, steps: int) -> np
 # n_o (bench joints other than the rotor), 1 if the feedforward has its own filter else 0,
 # LQ gain (5 + 2 n_o), Kalman filter form (n_x states, 3 outputs), the feedforward's filter
 # form (the same size), smoothed law form, schedule form, the other joints' static shape (n_o),
-# their rest offsets (n_o), the preview block (`previewed`; [0]: none)];
+# their rest offsets (n_o), the jump detector's block (`jumps.jump_block`; [0]: none), the
+# preview block (`previewed`; [0]: none)];
 # state: [estimate (n_x), torque integral, feedback voltage, command in the drive, started,
-# the feedforward filter's estimate (n_x)].
+# the feedforward filter's estimate (n_x), the jump detector's memory].
 _STATES, _OTHERS, _SEPARATE, _GAIN = 11, 12, 13, 14
+TOOL_ACCEL = 5  # BENCH_STATES' tool acceleration
 
 
 @jit()
@@ -328,6 +373,9 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     schedule = params[schedule_at:shape_at]
     shape, offsets = params[shape_at:offsets_at], params[offsets_at:end]
     integral, held, started = n_x, n_x + 2, n_x + 3
+    preview_at = end + jump_block_size(params[end], n_x)
+    jumps, jump_params = params[end] > 0.0, params[end:preview_at]
+    detector = state[2 * n_x + 4:]  # the jump detector's memory
     time_s, current, angle, torque = measurement[0], measurement[1], measurement[2], measurement[4]
     x = state[:n_x]
     x_ff = state[n_x + 4:2 * n_x + 4]  # the feedforward filter's estimate
@@ -341,19 +389,27 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
         state[held] = R * current
         state[started] = 1.0
         x_ff[:] = x
+        if jumps:
+            detector[:n_x] = x
     y = np.array([current, angle, torque])
-    kalman_correct(filter_form, n_x, 3, x, y)
+    work = np.empty(n_x)  # the filters' working space
+    kalman_correct(filter_form, n_x, 3, x, y, work)
     if separate:
-        kalman_correct(feedforward_form, n_x, 3, x_ff, y)
+        kalman_correct(feedforward_form, n_x, 3, x_ff, y, work)
+    jump = 0.0
+    if jumps:
+        jump = jump_correct(jump_params, n_x, detector, y, x, x_ff, work)
     tool_angle, tool_speed, tool_accel, disturbance = x[3], x[4], x[5], x[6]  # at this instant
     feedforward_accel_now = x_ff[5] if separate else tool_accel
     torque_now = (smoothed_derivatives(smooth, tool_angle)[0] + screw_inertia * tool_accel
                   + scheduled_torque(schedule, time_s))
     acting_time = time_s
     if delay != 0.0:
-        kalman_predict(filter_form, n_x, x, state[held])
+        kalman_predict(filter_form, n_x, x, state[held], work)
         if separate:
-            kalman_predict(feedforward_form, n_x, x_ff, state[held])
+            kalman_predict(feedforward_form, n_x, x_ff, state[held], work)
+        if jumps:
+            jump_predict(jump_params, n_x, detector, state[held], work)
         acting_time += period
     ahead = x  # where the command acts; x changes again only after its last use
     accel_ff = x_ff[5] if separate else ahead[5]
@@ -372,8 +428,8 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
         angle_off = (ahead[7 + j] - ahead[3]) - shape[j] * (ahead[1] - ahead[3])
         speed_off = (ahead[7 + n_o + j] - ahead[4]) - shape[j] * (ahead[2] - ahead[4])
         feedback -= gain[5 + j] * angle_off + gain[5 + n_o + j] * speed_off
-    if params[end] > 0.0:
-        feedback += previewed(params[end:], smooth, ahead[3], ahead[4], ahead[5])
+    if params[preview_at] > 0.0:
+        feedback += previewed(params[preview_at:], smooth, ahead[3], ahead[4], ahead[5])
     unclamped = v_ff + feedback
     command = clamp(unclamped, limit)
     # What the feedback really delivered (anti-windup of its own memory).
@@ -385,15 +441,17 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     if delay != 0.0:
         state[held] = command
     else:
-        kalman_predict(filter_form, n_x, x, command)
+        kalman_predict(filter_form, n_x, x, command, work)
         if separate:
-            kalman_predict(feedforward_form, n_x, x_ff, command)
+            kalman_predict(feedforward_form, n_x, x_ff, command, work)
+        if jumps:
+            jump_predict(jump_params, n_x, detector, command, work)
     # Telemetry at the measurement instant, so that it lines up with the trace.
     telemetry[0], telemetry[1] = tool_angle + torque_now / k_s, torque_now
     telemetry[2], telemetry[3] = tool_angle, tool_speed
     telemetry[4], telemetry[5] = tool_accel, disturbance
     telemetry[6], telemetry[7] = v_ff, state[integral]
-    telemetry[8] = feedforward_accel_now
+    telemetry[8], telemetry[9] = feedforward_accel_now, jump
     return command
 
 
@@ -402,7 +460,7 @@ class LQGController(KernelController):
                       "estimated_tool_angle_rad", "estimated_tool_speed_rad_s",
                       "estimated_tool_accel_rad_s2", "estimated_disturbance_Nm",
                       "feedforward_voltage_V", "torque_integral_Nms",
-                      "feedforward_tool_accel_rad_s2")
+                      "feedforward_tool_accel_rad_s2", "tool_jump_correction_rad_s2")
 
     def __init__(self, context: DesignContext, params: LQGParams):
         super().__init__(context)
@@ -423,22 +481,48 @@ class LQGController(KernelController):
             stiffness = 1.0 / twist[0]
             shape, offsets = twist[1:] / twist[0], twist[0] - twist[1:]
             models = [chain_bench_model(full, jerk, *noise) for jerk in jerks]
+            tested = chain_bench_model(full, *self.jump_filter_noise())
             problem = chain_lq_problem(full, p, context.period_s)
         else:
             stiffness, shape, offsets = plant.spring_Nm_per_rad, np.zeros(0), np.zeros(0)
             models = [bench_model(plant, jerk, *noise) for jerk in jerks]
+            tested = bench_model(plant, *self.jump_filter_noise())
             problem = lq_problem(plant, p, context.period_s)
         self.estimator_states = n_x = models[0].A.shape[0]
         # Without a filter of its own the feedforward's form is the estimator's, never read.
-        forms = [kalman_form(design_estimator(model, context.period_s)) for model in models]
+        designs = [design_estimator(model, context.period_s) for model in models]
+        forms = [kalman_form(design) for design in designs]
+        detector = self.jump_detector(tested, designs, context.period_s)
         kernel_params = np.concatenate([
             [stiffness, context.screw_inertia_kgm2, context.period_s,
              context.delay_samples, plant.inertia_kgm2, plant.damping_Nms_per_rad,
              plant.torque_constant_Nm_per_A, plant.resistance_ohm, plant.inductance_H,
              plant.voltage_limit_V, p.error_limit_Nm, n_x, len(shape), float(separate)],
             problem.gain(), forms[0], forms[-1], law.form, schedule, shape, offsets,
-            self.preview_block(problem)])
-        self.set_kernel(ControllerKernel(lqg_update, kernel_params, np.zeros(2 * n_x + 4)))
+            detector, self.preview_block(problem)])
+        memory = jump_memory_size(n_x, int(detector[0]))
+        self.set_kernel(ControllerKernel(lqg_update, kernel_params,
+                                         np.zeros(2 * n_x + 4 + memory)))
+
+    def jump_filter_noise(self) -> tuple[float, ...]:
+        """The jump detector's filter: the tool's acceleration held between jumps, little
+        process noise (so that its innovations keep a jump's signature), the sensors'."""
+        p = self.params
+        return (p.jump_filter_jerk_psd, p.jump_filter_disturbance_psd, p.jump_filter_voltage_psd,
+                p.current_noise_A**2, p.angle_noise_rad**2, p.torque_noise_Nm**2, 0.0)
+
+    def jump_detector(self, tested, designs: list, period_s: float) -> np.ndarray:
+        """The tool-jump detector's block (`jumps.jump_block`): testing the innovations of a
+        filter of `tested`, correcting it, the estimator and the feedforward's filter; [0]
+        without one."""
+        p = self.params
+        window = round(p.jump_window_s / period_s) if p.jump_sigma > 0.0 else 0
+        if window == 0:
+            return np.zeros(1)
+        design = design_estimator(tested, period_s)
+        return jump_block(design, designs[0], designs[-1], design.Ad, TOOL_ACCEL, window,
+                          p.jump_sigma, p.jump_min_rad_s2, p.jump_precision_rad_s2,
+                          p.jump_first_fraction)
 
     def preview_block(self, problem: LQProblem) -> np.ndarray:
         """The kernel's preview parameters (`previewed`): none for lqg."""

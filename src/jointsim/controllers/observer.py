@@ -209,12 +209,14 @@ def kalman_form_size(n: int, p: int) -> int:
 
 
 @jit(inline=True)
-def kalman_correct(form: np.ndarray, n: int, p: int, x: np.ndarray, y: np.ndarray) -> None:
-    """x(k|k) = x(k|k-1) + M (y(k) - C x(k|k-1)), in place. Written as loops: for these few
-    states a BLAS call costs more than the products (tests/test_compiled.py checks the loops
-    against the matrix products)."""
+def kalman_correct(form: np.ndarray, n: int, p: int, x: np.ndarray, y: np.ndarray,
+                   innovation: np.ndarray) -> np.ndarray:
+    """x(k|k) = x(k|k-1) + M (y(k) - C x(k|k-1)), in place; the innovation y(k) - C x(k|k-1)
+    goes into the first p elements of `innovation` (working space the caller owns: an array
+    made here would cost an allocation every sample), which is returned. Written as loops: for
+    these few states a BLAS call costs more than the products (tests/test_compiled.py checks
+    the loops against the matrix products)."""
     c_at, m_at = n * n + n, n * n + n + p * n
-    innovation = np.empty(p)
     for i in range(p):
         value = 0.0
         for j in range(n):
@@ -225,12 +227,14 @@ def kalman_correct(form: np.ndarray, n: int, p: int, x: np.ndarray, y: np.ndarra
         for i in range(p):
             value += form[m_at + i * n + j] * innovation[i]
         x[j] += value
+    return innovation
 
 
 @jit(inline=True)
-def kalman_predict(form: np.ndarray, n: int, x: np.ndarray, u: float) -> None:
-    """x(k+1|k) = Ad x(k|k) + Bd u(k), in place (loops, as kalman_correct)."""
-    predicted = np.empty(n)
+def kalman_predict(form: np.ndarray, n: int, x: np.ndarray, u: float, predicted: np.ndarray
+                   ) -> None:
+    """x(k+1|k) = Ad x(k|k) + Bd u(k), in place (loops, as kalman_correct); `predicted`: at
+    least n elements of working space."""
     for i in range(n):
         value = 0.0
         for j in range(n):
@@ -301,9 +305,9 @@ def tool_reference(block: np.ndarray, state: np.ndarray, measurement: np.ndarray
     if state[3] == 0.0:
         x[0], x[1], x[2] = measured, 0.0, 0.0
         state[3] = 1.0
-    kalman_correct(filter_form, 3, 1, x, np.array([measured]))
+    kalman_correct(filter_form, 3, 1, x, np.array([measured]), np.empty(1))
     now = x.copy()
-    kalman_predict(filter_form, 3, x, 0.0)
+    kalman_predict(filter_form, 3, x, 0.0, np.empty(3))
     acting = x if delay != 0.0 else now
     torque_now = (smoothed_derivatives(smooth, now[0])[0] + screw_inertia * now[2]
                   + scheduled_torque(schedule, time_s))
