@@ -100,7 +100,9 @@ class LQGParams:
     rest physical: the default sensor noise, a 5 Nm error clamp, a 10 mrad kink blend); the
     feedforward filter's jerk density and the disturbance's density from scans of the
     evaluation matrix (hard and soft joint, 10 and 20 kHz, delay 0 and 1, noise seeds and
-    model-error corners; README: lqg's feedforward filter)."""
+    model-error corners; README: lqg's feedforward filter); the tool-jump detector's threshold,
+    precision and first fraction from scans at 10 kHz with the delay (5 seeds, 16 corners) and
+    at 20 kHz (README: lqg's tool-jump detector)."""
 
     weight_current_A: float = param(10.0, unit="A", lo=0.0, lo_open=True, hi=1e6,
                                     doc="LQ: tolerated current tracking error")
