@@ -194,11 +194,12 @@ def test_check_verdict_follows_the_bound():
 
 
 def test_a_parameter_that_is_zero_in_the_start_is_not_searched():
-    """The search runs in logarithms: a random-walk tool model (decay 0) or a feedforward
-    without a filter of its own (0) is kept, not a crash in log(0)."""
-    start = LQGParams(tool_accel_decay_per_s=0.0, feedforward_jerk_psd=0.0)
+    """The search runs in logarithms: a random-walk tool model (decay 0), a feedforward
+    without a filter of its own (0) or no tool-jump detector (0) is kept, not a crash in
+    log(0)."""
+    start = LQGParams(tool_accel_decay_per_s=0.0, feedforward_jerk_psd=0.0, jump_sigma=0.0)
     names = design.searched_names(start)
-    assert "tool_accel_decay_per_s" not in names and "feedforward_jerk_psd" not in names
+    assert not {"tool_accel_decay_per_s", "feedforward_jerk_psd", "jump_sigma"} & set(names)
     assert set(design.searched_names(LQGParams())) == set(design.SEARCHED)
     problem = design.Problem({}, {}, [], names)
     logs = np.array([math.log(getattr(start, name)) for name in names])

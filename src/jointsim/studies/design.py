@@ -1,8 +1,9 @@
 """`jointsim design DRIVETRAIN.xml`: the lqg controller designed for a drivetrain, joint and timing.
 
 What `scripts/tune_controllers.py` did by hand for the default bench, automatically for any: the
-LQ weights, the estimator's tool and disturbance models and the kink smoothing (`SEARCHED`) are
-chosen to minimise the worst max torque error, max(R0, R1) in Nm, over a set of cases:
+LQ weights, the estimator's tool and disturbance models, the kink smoothing and the tool-jump
+detector's threshold and precision (`SEARCHED`) are chosen to minimise the worst max torque
+error, max(R0, R1) in Nm, over a set of cases:
 - tool profiles (`PROFILES`): the scenario's, a faster one (1000/400 rpm) and one where snug
   follows an acceleration (250 -> 400 rpm) instead of the default's slow-down; a profile the
   motor cannot drive at all (`jointsim check`'s quasi-static verdict) is left out, with a note;
@@ -77,6 +78,8 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "voltage_psd": (1e-2, 1e6),
     "disturbance_psd": (1e-2, 1e8),
     "kink_smoothing_rad": (1e-4, 0.1),
+    "jump_sigma": (3.0, 30.0),
+    "jump_precision_rad_s2": (100.0, 1e4),
 }
 """The lqg parameters searched and the range (their units) each is kept in. One that is 0 in
 the starting weights (a random-walk tool model, no feedforward filter of its own) is a choice of
