@@ -24,13 +24,14 @@ sizes a jump only to +-900 rad/s^2 however long it looks; this one to +-620 afte
 deviations, is at least `min_jump` (smaller ones, and the look of a 10 % model error, are left to
 the linear filters) and m is long enough to size it to `precision` (short windows give wild
 sizes from noise, and a wrong correction kicks the loop). Then every filter is corrected by what
-the jump did to it, (I - M C) e(m-1) a_hat(m), with its own M and Ad, and the innovations it
-explains are taken out of the stored ones. Only `first_fraction` of the first estimate is applied;
-for the next window of samples the same instant's size is estimated again on every new
-innovation (linear, no test) and the difference applied, so that the estimate converges on the
-jump instead of a second detection chasing a first one's noise.
+the jump did to it, (I - M C) e(m-1) a_hat(m), with its own M and Ad, and what it explains is
+taken out of the running correlations with the innovations (`jump_correct`). Only
+`first_fraction` of the first estimate is applied; for the next window of samples the same
+instant's size is estimated again on every new innovation (linear, no test) and the difference
+applied, so that the estimate converges on the jump instead of a second detection chasing a
+first one's noise.
 
-Built once per controller (`jump_block`); compiled (`jump_correct`, `jump_predict`), O(window^2)
+Built once per controller (`jump_block`); compiled (`jump_correct`, `jump_predict`), O(window)
 multiply-adds a sample.
 """
 
@@ -78,9 +79,8 @@ def jump_block(tested: EstimatorDesign, estimator: EstimatorDesign, follower: Es
     W (p x p), its whitened signatures (window x p), 1/E (window; 0 where E is), the
     signatures' overlaps (window x window, `_overlaps`), its corrections, the estimator's, the
     follower's (window x n each)]. The estimator and the follower are the two other filters fed
-    the same measurements and corrected for the same jump. window 0: no detector ([0])."""
-    if window <= 0 or sigma <= 0.0:
-        return np.zeros(1)
+    the same measurements and corrected for the same jump. window >= 1 (no detector is the
+    block [0], `jump_block_size`)."""
     n = tested.Ad.shape[0]
     direction = np.zeros(n)
     direction[accel_index] = 1.0
@@ -101,13 +101,13 @@ def jump_block(tested: EstimatorDesign, estimator: EstimatorDesign, follower: Es
 
 def _overlaps(whitened: np.ndarray) -> np.ndarray:
     """O[m-1, q-1] = sum_{a < min(m, q)} g(m-1-a) . g(q-1-a): how much of a jump's signature at
-    q samples back a jump at m samples back explains (O[m-1, m-1] = E(m))."""
-    window = whitened.shape[0]
-    table = np.zeros((window, window))
-    for m in range(1, window + 1):
-        for q in range(1, window + 1):
-            ages = np.arange(min(m, q))
-            table[m - 1, q - 1] = np.sum(whitened[m - 1 - ages] * whitened[q - 1 - ages])
+    q samples back a jump at m samples back explains (O[m-1, m-1] = E(m)). Each entry is the
+    one up-left of it plus its a = 0 term, g(m-1) . g(q-1): a running sum down the diagonals
+    of the signatures' Gram matrix."""
+    gram = whitened @ whitened.T
+    table = gram.copy()
+    for m in range(1, gram.shape[0]):
+        table[m, 1:] += table[m - 1, :-1]
     return table
 
 

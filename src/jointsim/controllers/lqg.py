@@ -50,7 +50,9 @@ and the feedback's memory u_prev keeps what the clamped output really delivered 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -81,6 +83,7 @@ from jointsim.controllers.jumps import (
     jump_predict,
 )
 from jointsim.controllers.observer import (
+    LinearModel,
     bench_model,
     chain_bench_model,
     design_estimator,
@@ -354,6 +357,19 @@ def previewed(block: np.ndarray, smooth: np.ndarray, tool_angle_rad: float,
     return total
 
 
+@jit(inline=True)
+def _predict(filter_form: np.ndarray, feedforward_form: np.ndarray, jump_params: np.ndarray,
+             separate: bool, jumps: bool, n_x: int, x: np.ndarray, x_ff: np.ndarray,
+             detector: np.ndarray, u: float, work: np.ndarray) -> None:
+    """Every filter's one-step prediction with the voltage u (V) in the drive: the estimator,
+    the feedforward's filter where it has its own (`separate`) and the jump detector's."""
+    kalman_predict(filter_form, n_x, x, u, work)
+    if separate:
+        kalman_predict(feedforward_form, n_x, x_ff, u, work)
+    if jumps:
+        jump_predict(jump_params, n_x, detector, u, work)
+
+
 @jit(KERNEL_SIGNATURE)
 def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
                telemetry: np.ndarray) -> float:
@@ -407,11 +423,8 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
                   + scheduled_torque(schedule, time_s))
     acting_time = time_s
     if delay != 0.0:
-        kalman_predict(filter_form, n_x, x, state[held], work)
-        if separate:
-            kalman_predict(feedforward_form, n_x, x_ff, state[held], work)
-        if jumps:
-            jump_predict(jump_params, n_x, detector, state[held], work)
+        _predict(filter_form, feedforward_form, jump_params, separate, jumps, n_x, x, x_ff,
+                 detector, state[held], work)
         acting_time += period
     ahead = x  # where the command acts; x changes again only after its last use
     accel_ff = x_ff[5] if separate else ahead[5]
@@ -443,11 +456,8 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     if delay != 0.0:
         state[held] = command
     else:
-        kalman_predict(filter_form, n_x, x, command, work)
-        if separate:
-            kalman_predict(feedforward_form, n_x, x_ff, command, work)
-        if jumps:
-            jump_predict(jump_params, n_x, detector, command, work)
+        _predict(filter_form, feedforward_form, jump_params, separate, jumps, n_x, x, x_ff,
+                 detector, command, work)
     # Telemetry at the measurement instant, so that it lines up with the trace.
     telemetry[0], telemetry[1] = tool_angle + torque_now / k_s, torque_now
     telemetry[2], telemetry[3] = tool_angle, tool_speed
@@ -482,19 +492,18 @@ class LQGController(KernelController):
             twist = full.static_twist_per_Nm()
             stiffness = 1.0 / twist[0]
             shape, offsets = twist[1:] / twist[0], twist[0] - twist[1:]
-            models = [chain_bench_model(full, jerk, *noise) for jerk in jerks]
-            tested = chain_bench_model(full, *self.jump_filter_noise())
+            bench = partial(chain_bench_model, full)
             problem = chain_lq_problem(full, p, context.period_s)
         else:
             stiffness, shape, offsets = plant.spring_Nm_per_rad, np.zeros(0), np.zeros(0)
-            models = [bench_model(plant, jerk, *noise) for jerk in jerks]
-            tested = bench_model(plant, *self.jump_filter_noise())
+            bench = partial(bench_model, plant)
             problem = lq_problem(plant, p, context.period_s)
+        models = [bench(jerk, *noise) for jerk in jerks]
         self.estimator_states = n_x = models[0].A.shape[0]
         # Without a filter of its own the feedforward's form is the estimator's, never read.
         designs = [design_estimator(model, context.period_s) for model in models]
         forms = [kalman_form(design) for design in designs]
-        detector = self.jump_detector(tested, designs, context.period_s)
+        detector = self.jump_detector(bench, designs, context.period_s)
         kernel_params = np.concatenate([
             [stiffness, context.screw_inertia_kgm2, context.period_s,
              context.delay_samples, plant.inertia_kgm2, plant.damping_Nms_per_rad,
@@ -513,15 +522,16 @@ class LQGController(KernelController):
         return (p.jump_filter_jerk_psd, p.jump_filter_disturbance_psd, p.jump_filter_voltage_psd,
                 p.current_noise_A**2, p.angle_noise_rad**2, p.torque_noise_Nm**2, 0.0)
 
-    def jump_detector(self, tested, designs: list, period_s: float) -> np.ndarray:
+    def jump_detector(self, bench: Callable[..., LinearModel], designs: list,
+                      period_s: float) -> np.ndarray:
         """The tool-jump detector's block (`jumps.jump_block`): testing the innovations of a
-        filter of `tested`, correcting it, the estimator and the feedforward's filter; [0]
-        without one."""
+        filter of the model `bench` makes with the detector's noise, correcting it, the
+        estimator and the feedforward's filter; [0] without one."""
         p = self.params
         window = round(p.jump_window_s / period_s) if p.jump_sigma > 0.0 else 0
         if window == 0:
             return np.zeros(1)
-        design = design_estimator(tested, period_s)
+        design = design_estimator(bench(*self.jump_filter_noise()), period_s)
         return jump_block(design, designs[0], designs[-1], design.Ad, TOOL_ACCEL, window,
                           p.jump_sigma, p.jump_min_rad_s2, p.jump_precision_rad_s2,
                           p.jump_first_fraction)
