@@ -305,9 +305,10 @@ def tool_reference(block: np.ndarray, state: np.ndarray, measurement: np.ndarray
     if state[3] == 0.0:
         x[0], x[1], x[2] = measured, 0.0, 0.0
         state[3] = 1.0
-    kalman_correct(filter_form, 3, 1, x, np.array([measured]), np.empty(1))
+    work = np.empty(3)  # the filter's working space
+    kalman_correct(filter_form, 3, 1, x, np.array([measured]), work)
     now = x.copy()
-    kalman_predict(filter_form, 3, x, 0.0, np.empty(3))
+    kalman_predict(filter_form, 3, x, 0.0, work)
     acting = x if delay != 0.0 else now
     torque_now = (smoothed_derivatives(smooth, now[0])[0] + screw_inertia * now[2]
                   + scheduled_torque(schedule, time_s))

@@ -82,8 +82,8 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "jump_precision_rad_s2": (100.0, 1e4),
 }
 """The lqg parameters searched and the range (their units) each is kept in. One that is 0 in
-the starting weights (a random-walk tool model, no feedforward filter of its own) is a choice of
-structure, kept as it is (`searched_names`)."""
+the starting weights (a random-walk tool model, no feedforward filter of its own, no tool-jump
+detector) is a choice of structure, kept as it is (`searched_names`)."""
 
 FAILED_SCORE_NM = 10.0
 """The least score of a case that diverged or failed (Nm)."""
