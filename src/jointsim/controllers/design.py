@@ -144,9 +144,12 @@ def smoothed_derivatives(smooth: np.ndarray, theta_rad: float
         return torque, slope, 0.0, 0.0
     u = (theta_rad - snug + w) / (2.0 * w)
     past = max(theta_rad - snug, 0.0)
-    # Float exponents: Python and compiled code both call pow(), bit for bit the same.
-    torque += dk * (2.0 * w * (u**3.0 - 0.5 * u**4.0) - past)
-    slope += dk * ((3.0 * u**2.0 - 2.0 * u**3.0) - (1.0 if past > 0.0 else 0.0))
+    # Products, not powers: numba may turn a power into products, Python calls pow(); written
+    # as products both round the same, bit for bit.
+    u2 = u * u
+    u3 = u2 * u
+    torque += dk * (2.0 * w * (u3 - 0.5 * u2 * u2) - past)
+    slope += dk * ((3.0 * u2 - 2.0 * u3) - (1.0 if past > 0.0 else 0.0))
     curvature = dk * 6.0 * u * (1.0 - u) / (2.0 * w)
     third = dk * (6.0 - 12.0 * u) / (4.0 * w * w)
     return torque, slope, curvature, third
@@ -163,7 +166,7 @@ def reference_values(smooth: np.ndarray, spring_Nm_per_rad: float, screw_inertia
             slope * w,
             w * (1.0 + slope / k_s),
             a * (1.0 + slope / k_s) + curv * w * w / k_s,
-            (3.0 * curv * w * a + third * w**3.0) / k_s)
+            (3.0 * curv * w * a + third * (w * w * w)) / k_s)
 
 
 def reference(law: SmoothedLaw, spring_Nm_per_rad: float, screw_inertia_kgm2: float,
