@@ -345,8 +345,10 @@ def test_kalman_loops_equal_the_matrix_products(n, p):
 def test_lqg_closed_loop_with_the_observer_as_matrix_products_agrees_within_1e9():
     """The whole closed loop (MuJoCo plant, noise on) with lqg's observer as loops, against the
     same kernel run in Python with the observer by its matrix definition: only the order of the
-    additions differs, so every signal agrees within 1e-9 of its range."""
-    scenario = load_scenario(None, SHORT)
+    additions differs, so every signal agrees within 1e-9 of its range. Without the motor fit:
+    redesigning on parameters that differ in their last digits moves the gains by about 1e-8
+    of themselves (the design's conditioning, not the observer's arithmetic)."""
+    scenario = load_scenario(None, [*SHORT, "controller.lqg.identify_s=0"])
     loops = simulate(build_bench(scenario))
     bench = build_bench(scenario)
     controller = bench.controller

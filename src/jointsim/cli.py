@@ -397,9 +397,22 @@ def summary(result: RunResult) -> str:
         f"  simulated {m['sim_time_s']:.3f} s in {m['wall_time_s']:.2f} s wall "
         f"({m['real_time_factor']:.2f} x real time)",
     ]
+    if "identification" in m:
+        lines.append(_identification_line(m))
     if not done:
         lines.insert(1, f"  RUN {m['status'].upper()}: {m['message']}")
     return "\n".join(lines)
+
+
+def _identification_line(m: dict) -> str:
+    """What the controller's motor fit found and whether it redesigned on it."""
+    line = f"  motor fit at {m['identified_at_s'] * 1e3:g} ms: {m['identification']}"
+    if "identified_rotor_inertia_kgm2" in m:
+        line += (f" (J_m {m['identified_rotor_inertia_kgm2']:.4g} kg m^2, k_m "
+                 f"{m['identified_torque_constant_Nm_per_A']:.4g} Nm/A, R "
+                 f"{m['identified_resistance_ohm']:.4g} ohm, L "
+                 f"{m['identified_inductance_H'] * 1e3:.4g} mH)")
+    return line
 
 
 def _tool_lines(m: dict) -> list[str]:

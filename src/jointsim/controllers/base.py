@@ -97,6 +97,7 @@ class Controller(ABC):
     def __init__(self, context: DesignContext):
         self.context = context
         self.telemetry: dict[str, float] = dict.fromkeys(self.telemetry_keys, 0.0)
+        self.adaptation: dict[str, float | str] = {}
 
     @abstractmethod
     def reset(self) -> None:
@@ -108,6 +109,18 @@ class Controller(ABC):
 
     def kernel(self) -> ControllerKernel | None:
         """The compiled form of this controller, or None (plain Python)."""
+        return None
+
+    def adaptation_sample(self) -> int | None:
+        """The control sample at which the run hands the controller what it measured so far
+        (`adapt`); None: never."""
+        return None
+
+    def adapt(self, history: np.ndarray) -> np.ndarray | None:
+        """Given every sample so far (rows: the measurement in MEASUREMENT_ORDER, then the
+        command in V), change the controller in flight; returns the kernel's new parameter
+        array (the same size) or None where nothing changed. `adaptation` reports what it did
+        (flat values for a run's metrics)."""
         return None
 
     def state_vector(self) -> np.ndarray:
@@ -148,6 +161,7 @@ class KernelController(Controller):
         self._kernel: ControllerKernel | None = None
         self._update: Callable | None = None
         self.state = np.zeros(0)
+        self._params_in_use = np.zeros(0)
 
     def set_kernel(self, kernel: ControllerKernel) -> None:
         replacements = self.context.python_replacements()
@@ -164,14 +178,26 @@ class KernelController(Controller):
         return self._kernel
 
     def reset(self) -> None:
+        """Back to the designed state and parameters (an adaptation lasts one run)."""
         self.state = self._kernel.initial_state.copy()
+        self._params_in_use = self._kernel.params.copy()
+        self.adaptation = {}
+
+    @property
+    def kernel_params(self) -> np.ndarray:
+        """The kernel's parameters as designed."""
+        return self._kernel.params
+
+    def use_params(self, params: np.ndarray) -> None:
+        """Run this run's remaining samples on other kernel parameters (`adapt`)."""
+        self._params_in_use[:] = params
 
     def update(self, measurement: Measurement) -> float:
         m = measurement
         values = np.array([m.time_s, m.current_A, m.motor_angle_rad, m.motor_speed_rad_s,
                            m.spring_torque_Nm], dtype=float)
         telemetry = np.zeros(len(self.telemetry_keys))
-        command = self._update(self._kernel.params, self.state, values, telemetry)
+        command = self._update(self._params_in_use, self.state, values, telemetry)
         self.telemetry.update(zip(self.telemetry_keys, telemetry.tolist(), strict=True))
         return float(command)
 

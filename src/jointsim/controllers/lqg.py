@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -75,6 +75,7 @@ from jointsim.controllers.design import (
     smoothed_derivatives,
     zoh,
 )
+from jointsim.controllers.identification import FITTED, MotorFit, fit_motor
 from jointsim.controllers.jumps import (
     jump_block,
     jump_block_size,
@@ -174,6 +175,16 @@ class LQGParams:
     jump_filter_voltage_psd: float = param(1.0, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
                                            doc="the tool-jump detector's filter: the "
                                                "circuit's voltage error's")
+    identify_s: float = param(0.05, unit="s", lo=0.0, hi=1e3,
+                              doc="fit the motor's J_m, k_m, R and L to the samples of the "
+                                  "run's first identify_s seconds and redesign on them once "
+                                  "(controllers/identification.py; 0: keep the believed "
+                                  "model; two-mass drivetrains without gear only)")
+    identify_window_s: float = param(5e-4, unit="s", lo=0.0, lo_open=True, hi=1.0,
+                                     doc="the motor fit's integration window")
+    identify_tolerance: float = param(0.03, lo=0.0, lo_open=True, hi=1.0,
+                                      doc="the motor fit is used only if each parameter's "
+                                          "relative standard error is below this")
 
 
 @dataclass(frozen=True)
@@ -556,3 +567,44 @@ class LQGController(KernelController):
     def set_state_vector(self, state: np.ndarray) -> None:
         self.state[self._state_slots()] = state
         self.state[self.estimator_states + 3] = 1.0
+
+    def adaptation_sample(self) -> int | None:
+        """The sample at which the motor is fitted (`identify_s`); None without a fit."""
+        if self.params.identify_s <= 0.0:
+            return None
+        return max(1, round(self.params.identify_s / self.context.period_s))
+
+    def adapt(self, history: np.ndarray) -> np.ndarray | None:
+        """Fit the motor to `history` and, where the fit is sound, go on as this controller
+        designed with the fitted J_m, k_m, R and L (its estimates carry over)."""
+        context = self.context
+        fit, refusal = self._motor_fit(history)
+        self.adaptation = {"identified_at_s": history.shape[0] * context.period_s,
+                           "identification": refusal or "applied"}
+        if fit is not None:
+            self.adaptation.update({f"identified_{name}": value
+                                    for name, value in fit.as_parameters().items()})
+        if refusal:
+            return None
+        fitted = replace(context, plant=replace(context.plant, **fit.as_parameters()))
+        params = type(self)(fitted, self.params).kernel_params
+        self.use_params(params)
+        return params
+
+    def _motor_fit(self, history: np.ndarray) -> tuple[MotorFit | None, str]:
+        """The fit and, where it is not to be used, why not ('' where it is)."""
+        believed, period = self.context.plant, self.context.period_s
+        if self.full_model or believed.gear_ratio != 1.0 or not believed.transducer_at_tool:
+            return None, "not fitted: the transducer's torque is not the rotor's only load"
+        fit = fit_motor(history, period, self.context.delay_samples, believed.voltage_limit_V,
+                        believed.rotor_damping_Nms_per_rad,
+                        max(1, round(self.params.identify_window_s / period)))
+        if fit is None:
+            return None, "not fitted: too few samples"
+        for name, value, error in zip(FITTED, fit.values, fit.relative_errors, strict=True):
+            if not error <= self.params.identify_tolerance:
+                return fit, f"not used: {name} fitted to {100 * error:.2g} % only"
+            if not 0.5 <= value / getattr(believed, name) <= 2.0:
+                return fit, f"not used: {name} fitted {value / getattr(believed, name):.3g} " \
+                            f"x the believed value"
+        return fit, ""

@@ -522,19 +522,25 @@ def run_plant(bench: Bench, plant: Plant, listener: Listener | None = None,
     if end_sample is not None:  # the run ends with the program: see it before the hold is over
         hold_s = drive.tool.hold_s if drive is not None else plant.hold_s
         chunk = min(chunk, max(1, math.floor(hold_s / period_s)))
+    controller_params = kernel.params.copy()  # an adaptation changes this run's copy only
+    adapt_at = bench.controller.adaptation_sample()
     wall_start = time.perf_counter()
     with plant.running() as warnings:
         try:
             ended, sent = RUNNING, 0
             while ended == RUNNING:
-                ended = loop(kernel.update, kernel.params, controller_state, plant.step,
+                stop = min(setup[_N_SAMPLES], rec.counters[0] + chunk)
+                if adapt_at is not None and rec.counters[0] < adapt_at:
+                    stop = min(stop, adapt_at)
+                ended = loop(kernel.update, controller_params, controller_state, plant.step,
                              plant.ints, plant.reals, plant.table, plant.qpos, plant.qvel,
                              plant.act, plant.clock, setup, reals, bench.sensors.form, draws,
                              ideal_at_samples, spring_coef, sensors["transducer_qpos"],
                              sensors["transducer_coef"], rec.fine, rec.control, telemetry,
                              rec.counters, rec.held, rec.saturated, warnings.raised,
-                             plant.failed, rec.info, min(setup[_N_SAMPLES],
-                                                         rec.counters[0] + chunk))
+                             plant.failed, rec.info, stop)
+                if ended == RUNNING and rec.counters[0] == adapt_at:
+                    _adapt(bench.controller, rec, controller_params)
                 if end_sample is not None:
                     _end_with_the_program(end_sample, setup, rec.counters, period_s)
                 if ended == RUNNING and listener is not None:
@@ -549,7 +555,16 @@ def run_plant(bench: Bench, plant: Plant, listener: Listener | None = None,
         _send_chunk(listener, bench, rec, spring_coef, k_s, sent, status, message, drive)
     trace = _build_trace(bench, rec, spring_coef, k_s, status, message, drive=drive)
     trace.extra["wall_time_s"] = time.perf_counter() - wall_start
+    trace.extra["adaptation"] = dict(bench.controller.adaptation)
     return trace
+
+
+def _adapt(controller: Controller, rec: _Recorder, params: np.ndarray) -> None:
+    """Hand the controller the samples so far; the loop goes on with the parameters it
+    returns (a Python controller's own are changed by `adapt` itself)."""
+    new = controller.adapt(rec.control[:rec.counters[0], :6])
+    if new is not None and params.size:
+        params[:] = new
 
 
 def _end_with_the_program(end_sample: Callable[[float], int | None], setup: np.ndarray,

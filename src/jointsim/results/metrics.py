@@ -101,6 +101,7 @@ def compute_metrics(trace: Trace, profile: SpeedProfile | ToolWindows, final_tar
         "wall_time_s": wall,
         "real_time_factor": trace.sim_time_s / wall if wall > 0 else float("nan"),
     }
+    metrics.update(trace.extra.get("adaptation", {}))
     if trace.tool_results:
         metrics.update(trace.tool_results)
     else:

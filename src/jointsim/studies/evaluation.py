@@ -208,14 +208,16 @@ def _outcome(row: dict[str, Any]) -> str:
 def write_results(rows: Sequence[dict[str, Any]], summary: Sequence[dict[str, Any]],
                   steps: Sequence[dict[str, Any]], out_dir: Path) -> list[Path]:
     """evaluate.csv (one row per run) and evaluate.json (rows, worst cases, torque steps)."""
-    keys = list(ROW_KEYS) + [k for k in rows[0] if k not in ROW_KEYS and k != "key"]
+    # Rows differ in their controller's own keys (an lqg's motor fit): every key, in order.
+    extra = dict.fromkeys(k for row in rows for k in row if k not in ROW_KEYS and k != "key")
+    keys = list(ROW_KEYS) + list(extra)
     csv_path, json_path = out_dir / "evaluate.csv", out_dir / "evaluate.json"
     with open(csv_path, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(keys)
         for row in rows:
-            writer.writerow([_csv_value(row[k]) for k in keys])
-    clean = [{k: json_safe(row[k]) for k in keys} for row in rows]
+            writer.writerow([_csv_value(row.get(k, "")) for k in keys])
+    clean = [{k: json_safe(row[k]) for k in keys if k in row} for row in rows]
     document = {"rows": clean,
                 "worst": [{k: json_safe(v) for k, v in s.items()} for s in summary],
                 "torque_step": [{k: json_safe(v) for k, v in s.items()} for s in steps]}

@@ -1,0 +1,101 @@
+"""Fitting the motor's parameters to what the bench measured: J_m, k_m, R and L.
+
+A model-based controller is only as good as the rotor inertia, torque constant, resistance and
+inductance it was designed with (the 16 +-10 % corners of `jointsim evaluate` are that error).
+Every tightening starts by accelerating the rotor, which is enough excitation to measure them,
+so a controller can fit them to its first samples and redesign itself once (`LQGParams.identify_s`).
+
+The fit is linear least squares on the integrals of the two equations of a two-mass bench over
+consecutive windows of `window` samples (integrals, not derivatives, so that the sensor noise
+averages out instead of being differentiated):
+
+    J_m (w(b) - w(a)) - k_m \\int i dt  = -\\int T dt - b_m \\int w dt       (rotor)
+    L (i(b) - i(a)) + R \\int i dt      = \\int v dt - k_m \\int w dt        (circuit)
+
+i, w and T are the measured current, motor speed and transducer torque (trapezoidal integrals
+between samples), v the voltage the drive applied (the command clamped to the limit, held over
+each period, one period later with a computation delay), b_m the believed viscous friction. The
+rotor equation is solved first; its k_m is the back-emf constant of the circuit's. It holds where
+the transducer's torque is the rotor's whole load: a two-mass drivetrain without gear.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from jointsim.controllers.base import MEASUREMENT_ORDER
+
+FITTED = ("rotor_inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "inductance_H")
+"""The DrivetrainParameters fields the fit gives, in MotorFit's order."""
+
+_CURRENT, _SPEED, _TORQUE = (MEASUREMENT_ORDER.index(name) for name in
+                             ("current_A", "motor_speed_rad_s", "spring_torque_Nm"))
+
+
+@dataclass(frozen=True)
+class MotorFit:
+    """The fitted parameters (SI: kg m^2, Nm/A, ohm, H, in FITTED's order) and the relative
+    standard error of each (its least-squares standard deviation over its value)."""
+
+    values: tuple[float, float, float, float]
+    relative_errors: tuple[float, float, float, float]
+
+    def as_parameters(self) -> dict[str, float]:
+        """The fit as DrivetrainParameters fields."""
+        return dict(zip(FITTED, self.values, strict=True))
+
+
+def applied_voltages(commands_V: np.ndarray, delay_samples: int, voltage_limit_V: float
+                     ) -> np.ndarray:
+    """The voltage the drive held over each period (V): the command clamped to the limit, one
+    period later with a delay; NaN where the drive held something the commands do not tell."""
+    held = np.clip(commands_V, -voltage_limit_V, voltage_limit_V)
+    return np.concatenate([np.full(delay_samples, np.nan), held[:held.size - delay_samples]])
+
+
+def _running_integral(values: np.ndarray, period_s: float) -> np.ndarray:
+    """The trapezoidal integral from the first sample to each sample."""
+    return np.concatenate([[0.0], np.cumsum(0.5 * (values[1:] + values[:-1])) * period_s])
+
+
+def _least_squares(columns: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The solution and the relative standard error of each of its entries."""
+    solution = np.linalg.lstsq(columns, target, rcond=None)[0]
+    residual = target - columns @ solution
+    variance = residual @ residual / max(target.size - columns.shape[1], 1)
+    spread = np.sqrt(variance * np.diag(np.linalg.pinv(columns.T @ columns)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return solution, np.where(solution != 0.0, spread / np.abs(solution), np.inf)
+
+
+def fit_motor(history: np.ndarray, period_s: float, delay_samples: int, voltage_limit_V: float,
+              damping_Nms_per_rad: float, window: int) -> MotorFit | None:
+    """Fit J_m, k_m, R, L to `history` (one row per control sample: the measurement in
+    MEASUREMENT_ORDER, then the voltage command in V) over windows of `window` samples; None
+    when there are fewer than four windows."""
+    applied = applied_voltages(history[:, len(MEASUREMENT_ORDER)], delay_samples,
+                               voltage_limit_V)
+    starts = np.arange(delay_samples, history.shape[0] - window, window)
+    if starts.size < 4:
+        return None
+    ends = starts + window
+    current, speed = history[:, _CURRENT], history[:, _SPEED]
+    charge, angle, impulse = (_running_integral(history[:, column], period_s)
+                              for column in (_CURRENT, _SPEED, _TORQUE))
+    volt_seconds = np.concatenate([[0.0], np.cumsum(np.nan_to_num(applied))]) * period_s
+
+    def over(integral: np.ndarray) -> np.ndarray:
+        return integral[ends] - integral[starts]
+
+    rotor, rotor_errors = _least_squares(
+        np.column_stack([speed[ends] - speed[starts], -over(charge)]),
+        -over(impulse) - damping_Nms_per_rad * over(angle))
+    torque_constant = rotor[1]
+    circuit, circuit_errors = _least_squares(
+        np.column_stack([current[ends] - current[starts], over(charge)]),
+        over(volt_seconds) - torque_constant * over(angle))
+    return MotorFit((float(rotor[0]), float(torque_constant), float(circuit[1]), float(circuit[0])),
+                    (float(rotor_errors[0]), float(rotor_errors[1]), float(circuit_errors[1]),
+                     float(circuit_errors[0])))

@@ -1,0 +1,115 @@
+"""The motor fit (controllers/identification.py) against a bench integrated by solve_ivp with
+known parameters, and in the loop: lqg designed 10 % off recovers the plant's parameters and
+most of its accuracy, where the fit is refused it says why, and it is the same whatever the
+run's chunking."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.integrate
+
+from jointsim.controllers.identification import FITTED, applied_voltages, fit_motor
+from jointsim.engines.simulation import simulate
+from jointsim.io.runs import run_bench
+from jointsim.io.scenario import build_bench, load_scenario
+from jointsim.studies.sweep import redesign
+
+PERIOD_S = 1e-4
+TRUE = {"rotor_inertia_kgm2": 1.5e-3, "torque_constant_Nm_per_A": 0.8, "resistance_ohm": 0.7,
+        "inductance_H": 3e-3}
+FRICTION_NMS, SPRING_NM_PER_RAD = 2e-3, 600.0
+WORST_CORNER = {"rotor_inertia_kgm2": 1.1, "torque_constant_Nm_per_A": 0.9}
+THREE_MASS = Path(__file__).parents[1] / "models" / "drivetrains" / "three_mass" / "three_mass.xml"
+TEN_KHZ_DELAYED = ["run.control_rate_Hz=10000", "run.delay_samples=1", 'run.engine="exact"']
+
+
+def _bench_history(delay_samples: int, n: int = 3000, seed: int = 1) -> np.ndarray:
+    """Rows [t, i, theta, w, T, command] of a motor behind a spring to a tool that accelerates,
+    driven by random voltages held over each period (applied one period late with a delay):
+    the continuous equations by solve_ivp, then the default sensor noise on i and T."""
+    J, K, R, L = (TRUE[name] for name in FITTED)
+    rng = np.random.default_rng(seed)
+    applied = 40.0 * rng.standard_normal(n) + np.linspace(0.0, 60.0, n)
+
+    def rhs(t, z, volts):
+        i, theta, w = z
+        twist = theta - 30.0 * t**2
+        return [(volts - R * i - K * w) / L, w,
+                (K * i - FRICTION_NMS * w - SPRING_NM_PER_RAD * twist) / J]
+
+    states = [np.zeros(3)]
+    for k in range(n - 1):
+        states.append(scipy.integrate.solve_ivp(
+            rhs, (k * PERIOD_S, (k + 1) * PERIOD_S), states[-1], args=(applied[k],),
+            rtol=1e-10, atol=1e-12).y[:, -1])
+    z = np.array(states)
+    t = np.arange(n) * PERIOD_S
+    torque = SPRING_NM_PER_RAD * (z[:, 1] - 30.0 * t**2)
+    commands = np.concatenate([applied[delay_samples:], np.zeros(delay_samples)])
+    return np.column_stack([t, z[:, 0] + 0.05 * rng.standard_normal(n), z[:, 1], z[:, 2],
+                            torque + 0.05 * rng.standard_normal(n), commands])
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_the_fit_recovers_the_parameters_of_an_independently_integrated_bench(delay):
+    fit = fit_motor(_bench_history(delay), PERIOD_S, delay, 1e3, FRICTION_NMS, window=5)
+    for name, value, error in zip(FITTED, fit.values, fit.relative_errors, strict=True):
+        assert error < 0.02, name
+        assert abs(value / TRUE[name] - 1.0) < max(4.0 * error, 2e-3), name
+
+
+def test_the_fit_reads_the_commands_with_the_computation_delay():
+    history = _bench_history(1)
+    wrong = fit_motor(history, PERIOD_S, 0, 1e3, FRICTION_NMS, window=5)
+    assert abs(wrong.values[3] / TRUE["inductance_H"] - 1.0) > 0.05
+
+
+def test_applied_voltages_are_clamped_and_delayed():
+    held = applied_voltages(np.array([10.0, 500.0, -500.0]), 1, 300.0)
+    assert np.isnan(held[0]) and held[1:].tolist() == [10.0, 300.0]
+
+
+def test_too_short_a_history_gives_no_fit():
+    assert fit_motor(_bench_history(0, n=30), PERIOD_S, 0, 1e3, FRICTION_NMS, 10) is None
+
+
+def _corner_run(identify_s: float):
+    scenario = load_scenario(overrides=[*TEN_KHZ_DELAYED,
+                                        f"controller.lqg.identify_s={identify_s}"])
+    bench = build_bench(scenario)
+    redesign(bench, scenario.controller, scenario.controller_params, WORST_CORNER)
+    return run_bench(scenario, bench)
+
+
+def test_lqg_designed_off_fits_the_plant_and_meets_r1_at_the_worst_corner():
+    fixed, fitted = _corner_run(0.0).metrics, _corner_run(0.05).metrics
+    truth = build_bench(load_scenario()).drivetrain.parameters()
+    assert fitted["identification"] == "applied" and "identification" not in fixed
+    for name in FITTED:
+        assert fitted[f"identified_{name}"] == pytest.approx(getattr(truth, name), rel=0.02)
+    assert fixed["max_torque_error_after_snug_Nm"] > 0.5
+    assert fitted["max_torque_error_after_snug_Nm"] < 0.5
+
+
+def test_a_fit_on_a_chain_drivetrain_is_refused_with_the_reason():
+    scenario = load_scenario(THREE_MASS, overrides=TEN_KHZ_DELAYED)
+    metrics = run_bench(scenario, build_bench(scenario)).metrics
+    assert metrics["identification"].startswith("not fitted: the transducer")
+
+
+def test_the_redesign_does_not_depend_on_how_the_run_is_chunked():
+    scenario = load_scenario(overrides=TEN_KHZ_DELAYED)
+    whole = simulate(build_bench(scenario))
+    streamed = simulate(build_bench(scenario), listener=lambda chunk: None, chunk_samples=70)
+    assert whole.extra["adaptation"]["identification"] == "applied"
+    for key, values in whole.control.items():
+        np.testing.assert_array_equal(values, streamed.control[key], err_msg=key)
+
+
+def test_an_adaptation_lasts_one_run():
+    bench = build_bench(load_scenario(overrides=[*TEN_KHZ_DELAYED, "sensors.noise=false"]))
+    designed = bench.controller.kernel_params.copy()
+    first, second = simulate(bench), simulate(bench)
+    np.testing.assert_array_equal(bench.controller.kernel_params, designed)
+    np.testing.assert_array_equal(first.fine["spring_torque_Nm"], second.fine["spring_torque_Nm"])
