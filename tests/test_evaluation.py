@@ -54,6 +54,10 @@ def test_reduced_matrix_writes_every_row_and_resumes_without_redoing(tmp_path, c
                 "peak_voltage_V", "voltage_saturation_fraction", "peak_current_A"):
         assert key in header
     assert {r["condition"] for r in document["rows"]} == {"nominal", "model_error", "noise"}
+    # Rows differ in their controller's own keys: lqg's motor fit is a column, empty for pid.
+    fits = {line.split(",")[0]: line.split(",")[header.index("identification")]
+            for line in (out / "evaluate.csv").read_text().splitlines()[1:]}
+    assert fits == {"pid": "", "lqg": "applied"}
     assert "Ranking" in printed and "lqg" in printed and "model_error" in printed
     by_key = {r["key"]: r for r in rows}
     # The LQG beats the PID on the hard joint by far (the study's ranking).
