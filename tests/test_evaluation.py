@@ -1,6 +1,7 @@
 """`jointsim evaluate` in a reduced matrix, its resume after an interruption, determinism, and the
 torque-step metrics against an analytic first-order response."""
 
+import csv
 import json
 import math
 
@@ -55,9 +56,9 @@ def test_reduced_matrix_writes_every_row_and_resumes_without_redoing(tmp_path, c
         assert key in header
     assert {r["condition"] for r in document["rows"]} == {"nominal", "model_error", "noise"}
     # Rows differ in their controller's own keys: lqg's motor fit is a column, empty for pid.
-    fits = {line.split(",")[0]: line.split(",")[header.index("identification")]
-            for line in (out / "evaluate.csv").read_text().splitlines()[1:]}
-    assert fits == {"pid": "", "lqg": "applied"}
+    with open(out / "evaluate.csv", newline="") as fh:
+        fits = {(row["controller"], row["identification"]) for row in csv.DictReader(fh)}
+    assert fits == {("pid", ""), ("lqg", "applied"), ("lqg", "confirmed the believed model: kept")}
     assert "Ranking" in printed and "lqg" in printed and "model_error" in printed
     by_key = {r["key"]: r for r in rows}
     # The LQG beats the PID on the hard joint by far (the study's ranking).

@@ -98,18 +98,34 @@ def test_a_fit_on_a_chain_drivetrain_is_refused_with_the_reason():
     assert metrics["identification"].startswith("not fitted: the transducer")
 
 
+def _designed_off(overrides=()):
+    scenario = load_scenario(overrides=[*TEN_KHZ_DELAYED, *overrides])
+    bench = build_bench(scenario)
+    redesign(bench, scenario.controller, scenario.controller_params, WORST_CORNER)
+    return bench
+
+
 def test_the_redesign_does_not_depend_on_how_the_run_is_chunked():
-    scenario = load_scenario(overrides=TEN_KHZ_DELAYED)
-    whole = simulate(build_bench(scenario))
-    streamed = simulate(build_bench(scenario), listener=lambda chunk: None, chunk_samples=70)
+    whole = simulate(_designed_off())
+    streamed = simulate(_designed_off(), listener=lambda chunk: None, chunk_samples=70)
     assert whole.extra["adaptation"]["identification"] == "applied"
     for key, values in whole.control.items():
         np.testing.assert_array_equal(values, streamed.control[key], err_msg=key)
 
 
 def test_an_adaptation_lasts_one_run():
-    bench = build_bench(load_scenario(overrides=[*TEN_KHZ_DELAYED, "sensors.noise=false"]))
+    bench = _designed_off(["sensors.noise=false"])
     designed = bench.controller.kernel_params.copy()
     first, second = simulate(bench), simulate(bench)
+    assert first.extra["adaptation"]["identification"] == "applied"
     np.testing.assert_array_equal(bench.controller.kernel_params, designed)
     np.testing.assert_array_equal(first.fine["spring_torque_Nm"], second.fine["spring_torque_Nm"])
+
+
+def test_a_fit_that_confirms_the_design_keeps_it():
+    scenario = load_scenario(overrides=TEN_KHZ_DELAYED)
+    kept = simulate(build_bench(scenario))
+    without = simulate(build_bench(load_scenario(overrides=[*TEN_KHZ_DELAYED,
+                                                            "controller.lqg.identify_s=0"])))
+    assert kept.extra["adaptation"]["identification"].startswith("confirmed")
+    np.testing.assert_array_equal(kept.fine["spring_torque_Nm"], without.fine["spring_torque_Nm"])

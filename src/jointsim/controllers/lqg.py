@@ -185,6 +185,9 @@ class LQGParams:
     identify_tolerance: float = param(0.03, lo=0.0, lo_open=True, hi=1.0,
                                       doc="the motor fit is used only if each parameter's "
                                           "relative standard error is below this")
+    identify_deadband: float = param(0.03, lo=0.0, hi=1.0,
+                                     doc="the motor fit redesigns only where a parameter is "
+                                         "off the believed one by more than this (relative)")
 
 
 @dataclass(frozen=True)
@@ -586,7 +589,12 @@ class LQGController(KernelController):
                                     for name, value in fit.as_parameters().items()})
         if refusal:
             return None
-        fitted = replace(context, plant=replace(context.plant, **fit.as_parameters()))
+        believed = context.plant
+        if all(abs(value / getattr(believed, name) - 1.0) <= self.params.identify_deadband
+               for name, value in fit.as_parameters().items()):
+            self.adaptation["identification"] = "confirmed the believed model: kept"
+            return None
+        fitted = replace(context, plant=replace(believed, **fit.as_parameters()))
         params = type(self)(fitted, self.params).kernel_params
         self.use_params(params)
         return params
