@@ -74,12 +74,16 @@ def test_too_short_a_history_gives_no_fit():
     assert fit_motor(_bench_history(0, n=30), PERIOD_S, 0, 1e3, FRICTION_NMS, 10) is None
 
 
-def _corner_run(identify_s: float):
-    scenario = load_scenario(overrides=[*TEN_KHZ_DELAYED,
-                                        f"controller.lqg.identify_s={identify_s}"])
+def _designed_off(overrides=()):
+    """The 10 kHz delayed bench with lqg designed at the worst corner, and its scenario."""
+    scenario = load_scenario(overrides=[*TEN_KHZ_DELAYED, *overrides])
     bench = build_bench(scenario)
     redesign(bench, scenario.controller, scenario.controller_params, WORST_CORNER)
-    return run_bench(scenario, bench)
+    return scenario, bench
+
+
+def _corner_run(identify_s: float):
+    return run_bench(*_designed_off([f"controller.lqg.identify_s={identify_s}"]))
 
 
 def test_lqg_designed_off_fits_the_plant_and_meets_r1_at_the_worst_corner():
@@ -98,23 +102,16 @@ def test_a_fit_on_a_chain_drivetrain_is_refused_with_the_reason():
     assert metrics["identification"].startswith("not fitted: the transducer")
 
 
-def _designed_off(overrides=()):
-    scenario = load_scenario(overrides=[*TEN_KHZ_DELAYED, *overrides])
-    bench = build_bench(scenario)
-    redesign(bench, scenario.controller, scenario.controller_params, WORST_CORNER)
-    return bench
-
-
 def test_the_redesign_does_not_depend_on_how_the_run_is_chunked():
-    whole = simulate(_designed_off())
-    streamed = simulate(_designed_off(), listener=lambda chunk: None, chunk_samples=70)
+    whole = simulate(_designed_off()[1])
+    streamed = simulate(_designed_off()[1], listener=lambda chunk: None, chunk_samples=70)
     assert whole.extra["adaptation"]["identification"] == "applied"
     for key, values in whole.control.items():
         np.testing.assert_array_equal(values, streamed.control[key], err_msg=key)
 
 
 def test_an_adaptation_lasts_one_run():
-    bench = _designed_off(["sensors.noise=false"])
+    bench = _designed_off(["sensors.noise=false"])[1]
     designed = bench.controller.kernel_params.copy()
     first, second = simulate(bench), simulate(bench)
     assert first.extra["adaptation"]["identification"] == "applied"

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from jointsim.controllers.base import MEASUREMENT_ORDER
+from jointsim.physics.drivetrain import DrivetrainParameters
 
 FITTED = ("rotor_inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "inductance_H")
 """The DrivetrainParameters fields the fit gives, in MotorFit's order."""
@@ -45,6 +46,11 @@ class MotorFit:
     def as_parameters(self) -> dict[str, float]:
         """The fit as DrivetrainParameters fields."""
         return dict(zip(FITTED, self.values, strict=True))
+
+    def ratios(self, believed: DrivetrainParameters) -> dict[str, float]:
+        """Each fitted value over the one `believed` has."""
+        return {name: value / getattr(believed, name)
+                for name, value in self.as_parameters().items()}
 
 
 def applied_voltages(commands_V: np.ndarray, delay_samples: int, voltage_limit_V: float
@@ -89,13 +95,12 @@ def fit_motor(history: np.ndarray, period_s: float, delay_samples: int, voltage_
     def over(integral: np.ndarray) -> np.ndarray:
         return integral[ends] - integral[starts]
 
-    rotor, rotor_errors = _least_squares(
+    rotor, rotor_errors = _least_squares(  # [J_m, k_m]
         np.column_stack([speed[ends] - speed[starts], -over(charge)]),
         -over(impulse) - damping_Nms_per_rad * over(angle))
     torque_constant = rotor[1]
-    circuit, circuit_errors = _least_squares(
-        np.column_stack([current[ends] - current[starts], over(charge)]),
+    circuit, circuit_errors = _least_squares(  # [R, L]
+        np.column_stack([over(charge), current[ends] - current[starts]]),
         over(volt_seconds) - torque_constant * over(angle))
-    return MotorFit((float(rotor[0]), float(torque_constant), float(circuit[1]), float(circuit[0])),
-                    (float(rotor_errors[0]), float(rotor_errors[1]), float(circuit_errors[1]),
-                     float(circuit_errors[0])))
+    return MotorFit(tuple(float(v) for v in (*rotor, *circuit)),
+                    tuple(float(e) for e in (*rotor_errors, *circuit_errors)))

@@ -589,12 +589,11 @@ class LQGController(KernelController):
                                     for name, value in fit.as_parameters().items()})
         if refusal:
             return None
-        believed = context.plant
-        if all(abs(value / getattr(believed, name) - 1.0) <= self.params.identify_deadband
-               for name, value in fit.as_parameters().items()):
+        if all(abs(ratio - 1.0) <= self.params.identify_deadband
+               for ratio in fit.ratios(context.plant).values()):
             self.adaptation["identification"] = "confirmed the believed model: kept"
             return None
-        fitted = replace(context, plant=replace(believed, **fit.as_parameters()))
+        fitted = replace(context, plant=replace(context.plant, **fit.as_parameters()))
         params = type(self)(fitted, self.params).kernel_params
         self.use_params(params)
         return params
@@ -609,10 +608,10 @@ class LQGController(KernelController):
                         max(1, round(self.params.identify_window_s / period)))
         if fit is None:
             return None, "not fitted: too few samples"
-        for name, value, error in zip(FITTED, fit.values, fit.relative_errors, strict=True):
+        ratios = fit.ratios(believed)
+        for name, error in zip(FITTED, fit.relative_errors, strict=True):
             if not error <= self.params.identify_tolerance:
                 return fit, f"not used: {name} fitted to {100 * error:.2g} % only"
-            if not 0.5 <= value / getattr(believed, name) <= 2.0:
-                return fit, f"not used: {name} fitted {value / getattr(believed, name):.3g} " \
-                            f"x the believed value"
+            if not 0.5 <= ratios[name] <= 2.0:
+                return fit, f"not used: {name} fitted {ratios[name]:.3g} x the believed value"
         return fit, ""
