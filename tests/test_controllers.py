@@ -27,7 +27,7 @@ from jointsim.controllers.observer import (
 from jointsim.io.runs import run_scenario
 from jointsim.io.scenario import build_bench, load_scenario
 from jointsim.joints.laws import JointSettings, build_joint
-from jointsim.physics.sensors import Measurement
+from jointsim.physics.sensors import Measurement, SensorModel, SensorSettings
 from jointsim.studies.evaluation import StepSettings, run_torque_step
 
 # A short tightening: half a turn of rundown, short ramps and holds (about 0.15 s simulated).
@@ -309,6 +309,44 @@ def test_lqg_runs_on_quantised_sensors_and_sees_only_quantised_values():
     assert result.metrics["status"] == "completed"
     # Quantisation at these steps is far below the default noise: R1 still holds.
     assert result.metrics["max_torque_error_after_snug_Nm"] < 0.5
+
+
+def test_sensor_error_variances_are_what_the_quantised_noisy_sensors_give():
+    """The variance each channel's measurement error has (the estimators' assumption), against
+    the sensor model's readings of slowly moving true signals."""
+    settings = SensorSettings(current_noise_A=0.02, angle_noise_rad=1e-4, torque_noise_Nm=0.01,
+                              encoder_counts_per_rev=4096, torque_lsb_Nm=0.05,
+                              current_lsb_A=0.0)
+    sensors = SensorModel(settings, np.random.default_rng(3))
+    n = 40000
+    truth = np.column_stack([np.linspace(1.0, 7.3, n), np.linspace(0.0, 40.0, n),
+                             np.linspace(5.0, 51.7, n)])
+    errors = np.array([[m.current_A, m.motor_angle_rad, m.spring_torque_Nm]
+                       for m in (sensors.measure(0.0, i, a, 0.0, t) for i, a, t in truth)]) - truth
+    expected = settings.error_variances()
+    # Quantisation alone (encoder step 1.5 mrad >> 0.1 mrad noise) is step^2 / 12.
+    assert expected[1] == pytest.approx((2 * np.pi / 4096)**2 / 12 + 1e-8)
+    np.testing.assert_allclose(errors.var(axis=0), expected, rtol=0.03)
+    assert settings.error_variances(noise=False)[0] == 0.0
+
+
+def test_lqg_assumes_the_bench_sensors_and_so_runs_on_a_coarse_encoder():
+    """A 4096-count encoder (1.5 mrad steps, the size of the torque limit's twist): the
+    estimator designed for the default 1e-5 rad angle noise diverges; by default it assumes the
+    sensors the scenario has, and meets R0 and R1."""
+    sets = ["sensors.encoder_counts_per_rev=4096", 'run.engine="exact"']
+    believed = run_scenario(load_scenario(None, [*sets, "controller.lqg.angle_noise_rad=1e-5"]))
+    assert believed.metrics["diverged"]
+    result = run_scenario(load_scenario(None, sets))
+    assert result.metrics["status"] == "completed"
+    assert result.metrics["R0_pass"] and result.metrics["R1_pass"]
+    # Explicit levels still win over the bench's.
+    bench = bench_for("lqg", "sensors.torque_noise_Nm=0.2")
+    context = bench.controller.context
+    assert bench.controller.measurement_variances[2] == pytest.approx(0.2**2)
+    explicit = build_controller("lqg", LQGParams(torque_noise_Nm=0.05), context)
+    default = bench_for("lqg").controller
+    np.testing.assert_array_equal(explicit.kernel_params, default.kernel_params)
 
 
 def _time_to_half(t: np.ndarray, estimate: np.ndarray, jump: float, after_s: float) -> float:

@@ -40,7 +40,10 @@ class DesignContext:
     joint's torque (the torque-step check holds the tool still and steps it); None: none.
     chain: the drivetrain's full linear mechanics (every mass, the transducer where it is), for
     the controllers designed on it where the two-mass model is not the bench; None: not known
-    (the two-mass model is then all a controller has)."""
+    (the two-mass model is then all a controller has). sensor_variances: the variance of one
+    sample's error on the current (A^2), motor angle (rad^2) and transducer torque (Nm^2)
+    (`SensorSettings.error_variances`), what an estimator assumes where its parameters do not
+    say; None: not known (`observer.assumed_variances`)."""
 
     plant: DrivetrainParameters
     law: JointLaw
@@ -49,6 +52,7 @@ class DesignContext:
     delay_samples: int
     torque_schedule: Callable[[float], float] | None = None
     chain: BenchChain | None = None
+    sensor_variances: tuple[float, float, float] | None = None
 
     def scheduled_torque_Nm(self, time_s: float) -> float:
         """The extra reference torque at `time_s` (0 without a schedule)."""

@@ -85,12 +85,14 @@ from jointsim.controllers.jumps import (
 )
 from jointsim.controllers.observer import (
     LinearModel,
+    assumed_variances,
     bench_model,
     chain_bench_model,
     design_estimator,
     kalman_correct,
     kalman_form,
     kalman_predict,
+    noise_param,
 )
 from jointsim.joints.laws import law_torque
 from jointsim.params import param
@@ -101,7 +103,7 @@ class LQGParams:
     """The `[controller.lqg]` section: LQ weights as tolerated errors, estimator noise levels.
 
     Defaults from `scripts/tune_controllers.py` (weights, jerk density and decay searched; the
-    rest physical: the default sensor noise, a 5 Nm error clamp, a 10 mrad kink blend); the
+    rest physical: the bench's sensor noise, a 5 Nm error clamp, a 10 mrad kink blend); the
     feedforward filter's jerk density and the disturbance's density from scans of the
     evaluation matrix (hard and soft joint, 10 and 20 kHz, delay 0 and 1, noise seeds and
     model-error corners; README: lqg's feedforward filter); the tool-jump detector's threshold,
@@ -135,12 +137,9 @@ class LQGParams:
                                    doc="estimator: spectral density of the torque disturbance rate")
     voltage_psd: float = param(1e2, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
                                doc="estimator: spectral density of the circuit's voltage error")
-    current_noise_A: float = param(0.05, unit="A", lo=0.0, lo_open=True, hi=100.0,
-                                   doc="estimator: assumed current sensor noise (std)")
-    angle_noise_rad: float = param(1e-5, unit="rad", lo=0.0, lo_open=True, hi=1.0,
-                                   doc="estimator: assumed motor angle sensor noise (std)")
-    torque_noise_Nm: float = param(0.05, unit="Nm", lo=0.0, lo_open=True, hi=100.0,
-                                   doc="estimator: assumed torque sensor noise (std)")
+    current_noise_A: float | None = noise_param("A", 100.0, "current sensor")
+    angle_noise_rad: float | None = noise_param("rad", 1.0, "motor angle sensor")
+    torque_noise_Nm: float | None = noise_param("Nm", 100.0, "torque sensor")
     error_limit_Nm: float = param(5.0, unit="Nm", lo=0.0, lo_open=True, hi=1e4,
                                   doc="the torque error the LQ law sees is clamped to this: a "
                                       "large step is approached at bounded speed, not by a "
@@ -497,8 +496,10 @@ class LQGController(KernelController):
                                                             lumped_only=self.full_model)
         _, schedule = context.compiled_forms()
         law = SmoothedLaw(context.law, p.kink_smoothing_rad)
-        noise = (p.disturbance_psd, p.voltage_psd, p.current_noise_A**2,
-                 p.angle_noise_rad**2, p.torque_noise_Nm**2, p.tool_accel_decay_per_s)
+        self.measurement_variances = assumed_variances(
+            context, (p.current_noise_A, p.angle_noise_rad, p.torque_noise_Nm))
+        noise = (p.disturbance_psd, p.voltage_psd, *self.measurement_variances,
+                 p.tool_accel_decay_per_s)
         self.separate_feedforward = separate = p.feedforward_jerk_psd > 0.0
         jerks = (p.tool_jerk_psd, p.feedforward_jerk_psd) if separate else (p.tool_jerk_psd,)
         if self.full_model:
@@ -534,7 +535,7 @@ class LQGController(KernelController):
         process noise (so that its innovations keep a jump's signature), the sensors'."""
         p = self.params
         return (p.jump_filter_jerk_psd, p.jump_filter_disturbance_psd, p.jump_filter_voltage_psd,
-                p.current_noise_A**2, p.angle_noise_rad**2, p.torque_noise_Nm**2, 0.0)
+                *self.measurement_variances, 0.0)
 
     def jump_detector(self, bench: Callable[..., LinearModel], designs: list,
                       period_s: float) -> np.ndarray:

@@ -244,16 +244,37 @@ def kalman_predict(form: np.ndarray, n: int, x: np.ndarray, u: float, predicted:
         x[i] = predicted[i] + form[n * n + i] * u
 
 
+FALLBACK_STD = (0.05, 1e-5, 0.05)
+"""The measurement error (std) an estimator assumes on the current (A), the motor angle (rad) and
+the transducer torque (Nm) where neither its parameters nor the bench give one (an exact
+sensor, or a bench not known): the default bench's sensors."""
+
+
+def assumed_variances(context: DesignContext, stds: tuple[float | None, ...]
+                      ) -> tuple[float, float, float]:
+    """The error variance an estimator assumes on the current (A^2), motor angle (rad^2) and
+    transducer torque (Nm^2): the std its parameters give (`stds`, None: not given), else the
+    bench's (`DesignContext.sensor_variances`: noise and quantisation), else FALLBACK_STD."""
+    bench = context.sensor_variances or (0.0, 0.0, 0.0)
+    return tuple(std**2 if std is not None else known if known > 0.0 else fallback**2
+                 for std, known, fallback in zip(stds, bench, FALLBACK_STD, strict=True))
+
+
+def noise_param(unit: str, hi: float, what: str) -> float | None:
+    """An estimator's assumed sensor noise (std) as a parameter: by default the bench's."""
+    return param(None, unit=unit, lo=0.0, lo_open=True, hi=hi, kind=float,
+                 doc=f"assumed {what} noise (std); default: the bench's [sensors] (its std "
+                     f"and quantisation step / sqrt(12) combined)")
+
+
 @dataclass(frozen=True)
 class ToolReferenceParams:
     """The tool estimator's and the reference's parameters of ff and ff_current."""
 
     tool_jerk_psd: float = param(1e9, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
                                  doc="tool estimator: spectral density of the tool's jerk")
-    angle_noise_rad: float = param(1e-5, unit="rad", lo=0.0, lo_open=True, hi=1.0,
-                                   doc="tool estimator: assumed motor angle noise (std)")
-    torque_noise_Nm: float = param(0.05, unit="Nm", lo=0.0, lo_open=True, hi=100.0,
-                                   doc="tool estimator: assumed torque sensor noise (std)")
+    angle_noise_rad: float | None = noise_param("rad", 1.0, "motor angle")
+    torque_noise_Nm: float | None = noise_param("Nm", 100.0, "torque sensor")
     kink_smoothing_rad: float = param(1e-2, unit="rad", lo=0.0, hi=1.0,
                                       doc="half width of the smoothed snug kink in the reference")
 
@@ -278,7 +299,9 @@ def tool_reference_block(context: DesignContext, plant: JointSidePlant,
     estimator's filter (from theta - T_m / k_s, a 3-state Kalman filter) and the controller's
     smoothed copy of the joint law."""
     k_s = plant.spring_Nm_per_rad
-    variance = params.angle_noise_rad**2 + (params.torque_noise_Nm / k_s)**2
+    _, angle, torque = assumed_variances(context, (None, params.angle_noise_rad,
+                                                   params.torque_noise_Nm))
+    variance = angle + (np.sqrt(torque) / k_s)**2  # the torque's error as a tool angle's
     design = design_estimator(tool_model(params.tool_jerk_psd, variance), context.period_s)
     _, schedule = context.compiled_forms()
     law = SmoothedLaw(context.law, params.kink_smoothing_rad)

@@ -417,9 +417,12 @@ def build_bench(scenario: Scenario) -> Bench:
     nutrunner = _nutrunner(scenario)
     if nutrunner is not None:  # a tool that can be pushed back: the bench emulates the reaction
         law, screw_inertia = ReactionLaw(law), -screw_inertia
+    # The sensors' noise levels count whether or not the noise is on: a noise-free run keeps
+    # the design of the noisy one.
     context = DesignContext(plant=train.parameters(), law=law, screw_inertia_kgm2=screw_inertia,
                             period_s=1.0 / run.control_rate_Hz, delay_samples=run.delay_samples,
-                            chain=BenchChain.from_drivetrain(train))
+                            chain=BenchChain.from_drivetrain(train),
+                            sensor_variances=scenario.sensors.error_variances())
     try:
         controller = cached_controller(scenario.controller, scenario.controller_params, context)
     except DesignError as exc:

@@ -40,6 +40,22 @@ class SensorSettings:
     torque_lsb_Nm: float = param(0.0, unit="Nm", lo=0.0, hi=10.0, doc="torque ADC step")
     current_lsb_A: float = param(0.0, unit="A", lo=0.0, hi=10.0, doc="current ADC step")
 
+    @property
+    def angle_step_rad(self) -> float:
+        """The encoder's step (rad; 0: not quantised)."""
+        counts = self.encoder_counts_per_rev
+        return 2.0 * np.pi / counts if counts else 0.0
+
+    def error_variances(self, noise: bool = True) -> tuple[float, float, float]:
+        """The variance of one sample's error on each channel an estimator reads (current A^2,
+        motor angle rad^2, transducer torque Nm^2): the noise's (where `noise`) plus the
+        quantisation's, step^2 / 12 (the rounding error of a step small against the noise or
+        the signal's change between samples is near uniform and white)."""
+        stds = (self.current_noise_A, self.angle_noise_rad, self.torque_noise_Nm) if noise \
+            else (0.0, 0.0, 0.0)
+        steps = (self.current_lsb_A, self.angle_step_rad, self.torque_lsb_Nm)
+        return tuple(std**2 + step**2 / 12.0 for std, step in zip(stds, steps, strict=True))
+
 
 class SensorModel:
     """Turns the true sampled signals into a Measurement (noise, then quantisation).
@@ -51,10 +67,9 @@ class SensorModel:
         self.settings = settings
         self.rng = rng
         s = settings
-        counts = s.encoder_counts_per_rev
         self.form = np.array([float(s.noise), s.current_noise_A, s.angle_noise_rad,
                               s.speed_noise_rad_s, s.torque_noise_Nm, s.current_lsb_A,
-                              2.0 * np.pi / counts if counts else 0.0, s.torque_lsb_Nm])
+                              s.angle_step_rad, s.torque_lsb_Nm])
 
     def draws(self, n_samples: int) -> np.ndarray:
         """The noise draws of the next `n_samples` samples ((n, 4), zeros without noise): the

@@ -548,7 +548,8 @@ def later_jump(profile: SpeedProfile, index: int, later_by_s: float) -> SpeedPro
 
 def _measurement_rows(window: _Window) -> tuple[np.ndarray, np.ndarray, float]:
     """The bench state's rows of the measured current, motor angle and transducer torque, their
-    noise standard deviations, and the transducer torque's coefficient on the tool angle."""
+    errors' standard deviations (noise and quantisation), and the transducer torque's
+    coefficient on the tool angle."""
     train, settings = window.bench.drivetrain, window.bench.sensors.settings
     bench_dofs = list(window.model.bench_dofs)
     n = len(bench_dofs)
@@ -558,8 +559,7 @@ def _measurement_rows(window: _Window) -> tuple[np.ndarray, np.ndarray, float]:
     transducer = tendon_coefficients(train.model, train.transducer_tendon) * \
         train.transducer_stiffness_Nm_per_rad
     rows[2, :n] = transducer[bench_dofs]
-    sigma = np.array([settings.current_noise_A, settings.angle_noise_rad,
-                      settings.torque_noise_Nm]) if settings.noise else np.zeros(3)
+    sigma = np.sqrt(settings.error_variances(noise=settings.noise))
     return rows, sigma, float(transducer[train.tool_dof])
 
 
@@ -569,9 +569,9 @@ def told_apart_at(window: _Window, first: tuple[np.ndarray, np.ndarray],
     """The first control instant (s) at which the measurements of two tool motions ((forcing,
     tool angle) over the window's steps) under the same voltages differ by `sigmas` standard
     deviations of the sensor noise: the Mahalanobis distance of the whole sequence of
-    measurements so far, white noise on the current, the motor angle and the transducer torque
-    (the channels the controllers read); a channel without noise tells them apart as soon as
-    they differ at all (by more than rounding)."""
+    measurements so far, white errors (noise, quantisation) on the current, the motor angle and
+    the transducer torque (the channels the controllers read); a channel without either tells
+    them apart as soon as they differ at all (by more than rounding)."""
     rows, sigma, tool_coef = _measurement_rows(window)
     s = window.substeps
     difference = np.zeros(len(window.phi))
