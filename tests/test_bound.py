@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from functools import partial
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from jointsim.io.scenario import build_bench, load_scenario
 from jointsim.joints.laws import ideal_torque
 from jointsim.physics.drivetrain import tendon_coefficients
 from jointsim.physics.sensors import SensorModel
-from jointsim.studies.bound import TrackingProblem, bench_bound, solve_tracking
+from jointsim.studies.bound import Alternative, TrackingProblem, bench_bound, solve_tracking
 
 
 def kinked_ramp_bound(a: float, b: float, v_max: float, rho: float, lead: float,
@@ -90,8 +91,9 @@ def test_first_order_plant_causal_bound(alternative: str) -> None:
     problem = TrackingProblem(phi=np.array([[phi]]), gamma=np.array([b * (1 - phi) / a]),
                               forcing=np.zeros((n, 1)), output_row=np.array([-1.0]),
                               offset=up, counted=t <= lead + tau + 1e-12, substeps=substeps,
-                              x_init=np.zeros(1), v_max_V=v_max, alternative_offset=other,
-                              shared_periods=round(lead / (h * substeps)))
+                              x_init=np.zeros(1), v_max_V=v_max,
+                              alternatives=(Alternative(
+                                  offset=other, shared_periods=round(lead / (h * substeps))),))
     expected = kinked_ramp_bound(a, b, v_max, rho, lead if alternative == "flat" else 0.0, tau)
     assert solve_tracking(problem).max_error == pytest.approx(expected, rel=1e-6)
 
@@ -200,38 +202,44 @@ def test_alternative_given_as_forcing_is_the_same_problem() -> None:
     counted = t[:n] <= lead + tau + 1e-12
     common = dict(phi=np.array([[phi]]), gamma=np.array([b * (1 - phi) / a]),
                   forcing=np.zeros((n, 1)), output_row=np.array([-1.0]), offset=up[:n],
-                  counted=counted, substeps=substeps, x_init=np.zeros(1), v_max_V=v_max,
-                  alternative_offset=np.zeros(n),
-                  alternative_forcing=(phi * down[:n] - down[1:])[:, None],
-                  shared_periods=round(lead / (h * substeps)))
-    moved = solve_tracking(TrackingProblem(**common, alternative_counted=counted))
+                  counted=counted, substeps=substeps, x_init=np.zeros(1), v_max_V=v_max)
+    alternative = partial(Alternative, offset=np.zeros(n),
+                          forcing=(phi * down[:n] - down[1:])[:, None],
+                          shared_periods=round(lead / (h * substeps)))
+    moved = solve_tracking(TrackingProblem(**common, alternatives=(alternative(counted=counted),)))
     assert moved.max_error == pytest.approx(kinked_ramp_bound(a, b, v_max, rho, 0.0, tau),
                                             rel=1e-6)
-    early = solve_tracking(TrackingProblem(**common, alternative_counted=t[:n] < lead - 1e-12))
+    early = solve_tracking(TrackingProblem(
+        **common, alternatives=(alternative(counted=t[:n] < lead - 1e-12),)))
     assert early.max_error == pytest.approx(kinked_ramp_bound(a, b, v_max, rho, lead, tau),
                                             rel=1e-6)
 
 
-def test_later_jump_is_the_profile_until_its_jump_and_continuous() -> None:
-    """The alternative motion: the same as the profile until the jump, the segment that ends
-    there prolonged at its own acceleration, speed continuous at every boundary."""
-    from jointsim.studies.bound import LATER_BY_S, later_jump, tool_jumps
+@pytest.mark.parametrize("shift_s", [2e-3, -2e-4])
+def test_moved_jump_is_the_profile_until_its_jump_and_continuous(shift_s: float) -> None:
+    """An alternative motion: the same as the profile until the earlier of its and the
+    profile's jump, the segment that ends there prolonged (shortened) at its own acceleration,
+    the next one's acceleration after, speed continuous at every boundary."""
+    from jointsim.studies.bound import later_jump, tool_jumps
 
     scenario = load_scenario(None, [])
     profile = build_bench(scenario).profile
     jumps = tool_jumps(profile, 0.0, profile.duration_s)
     assert [j.segment for _, j in jumps][:3] == ["rundown", "snug slowdown", "first stage"]
     for index, jump in jumps:
-        later = later_jump(profile, index, LATER_BY_S)
-        before = np.linspace(0.0, jump.time_s, 200, endpoint=False)
-        for ours, theirs in zip(profile.sample(before), later.sample(before), strict=True):
+        moved = later_jump(profile, index, shift_s)
+        before = np.linspace(0.0, jump.time_s + min(shift_s, 0.0), 200, endpoint=False)
+        for ours, theirs in zip(profile.sample(before), moved.sample(before), strict=True):
             np.testing.assert_allclose(theirs, ours, rtol=0, atol=1e-12)
-        ended = profile.segments[index]
-        _, speed, accel = later.sample(np.array([jump.time_s + 0.5 * LATER_BY_S]))
-        assert accel[0] == pytest.approx(ended.accel_rad_s2, rel=1e-12)
-        assert speed[0] == pytest.approx(ended.end_speed_rad_s + 0.5 * LATER_BY_S
-                                         * ended.accel_rad_s2, rel=1e-12)
-        for left, right in zip(later.segments[:-1], later.segments[1:], strict=True):
+        ended, begun = profile.segments[index], profile.segments[index + 1]
+        between = jump.time_s + 0.5 * shift_s
+        _, speed, accel = moved.sample(np.array([between]))
+        expected_accel = ended.accel_rad_s2 if shift_s > 0 else begun.accel_rad_s2
+        assert accel[0] == pytest.approx(expected_accel, rel=1e-12, abs=1e-9)
+        if shift_s > 0:
+            assert speed[0] == pytest.approx(ended.end_speed_rad_s + 0.5 * shift_s
+                                             * ended.accel_rad_s2, rel=1e-12)
+        for left, right in zip(moved.segments[:-1], moved.segments[1:], strict=True):
             assert right.start_speed_rad_s == pytest.approx(left.end_speed_rad_s, abs=1e-12)
 
 
@@ -319,6 +327,27 @@ def test_unknown_tool_figure_is_above_anticipation_and_grows_with_the_noise(benc
     assert float(np.abs(trace.torque_error_Nm[inside]).max()) > figure.solution.max_error
 
 
+def test_moving_the_jump_both_ways_takes_away_the_known_instant(monkeypatch) -> None:
+    """With one alternative, the jump LATER_BY_S later, the LP brakes exactly from the real
+    jump's instant at a compromise rate: it knows when the jump would come. With the jump also
+    moved both ways, from a period to 1.2 ms, the voltages are shared with motions whose jump
+    comes at other instants, and the figure rises."""
+    from jointsim.studies import bound as B
+
+    noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    end = noisy.profile.segment("snug slowdown").end_s - 1e-4  # the slowdown's jump only
+    family = B.bench_bound(noisy, "unknown_tool", end_s=end)
+    index, = [k for k, j in B.tool_jumps(noisy.profile, 0.0, end) if j.segment == "snug slowdown"]
+    assert [j.segment for j in family.jumps] == ["snug slowdown"]
+    shifts = B.jump_shifts(noisy.profile, index, 1e-4)
+    assert shifts[-1] == B.LATER_BY_S and min(shifts) == pytest.approx(-1.2e-3)
+    assert sorted(abs(x) for x in shifts[:-1]) == pytest.approx(
+        sorted(2 * [1e-4, 2e-4, 3e-4, 5e-4, 8e-4, 1.2e-3]))
+    monkeypatch.setattr(B, "jump_shifts", lambda *args: [B.LATER_BY_S])
+    single = B.bench_bound(noisy, "unknown_tool", end_s=end)
+    assert family.solution.max_error > 1.3 * single.solution.max_error
+
+
 def test_lp_falls_back_to_the_other_highs_methods(monkeypatch) -> None:
     """Where HiGHS's default stops without a status (gear_stage's stiff mesh did), the interior
     point method, then the dual simplex, are tried; the answer is still the hand-derived one,
@@ -382,6 +411,7 @@ def test_unknown_tool_figure_does_not_need_the_whole_lead(bench, monkeypatch) ->
 
     noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
     end = noisy.profile.segment("first stage").end_s - 1e-4
+    monkeypatch.setattr(B, "SHIFTS_S", (2e-4,))  # fewer alternatives: shorter LPs
     short = B.bench_bound(noisy, "unknown_tool", end_s=end).solution.max_error
     monkeypatch.setattr(B, "JUMP_LEAD_S", 1.0)
     whole = B.bench_bound(noisy, "unknown_tool", end_s=end).solution.max_error
@@ -389,13 +419,19 @@ def test_unknown_tool_figure_does_not_need_the_whole_lead(bench, monkeypatch) ->
     assert short == pytest.approx(whole, rel=1e-3)
 
 
-def test_a_figure_whose_window_starts_after_snug_reports_no_error_before_it(bench) -> None:
-    """On the default bench at 10 kHz the worst jump of the unknown-tool figure is the end of
-    the first stop, whose LP starts after snug: its error before snug is none (null in the
-    JSON, '-' in the summary), not a crash; the other figures start before snug and have one."""
+def test_a_figure_whose_window_starts_after_snug_reports_no_error_before_it(
+        bench, monkeypatch) -> None:
+    """The unknown-tool figure of the jumps after snug only (the first stop's and the pause's)
+    has LPs that start after snug: its error before snug is none (null in the JSON, '-' in the
+    summary), not a crash; the other figures start before snug and have one."""
     from jointsim.studies import bound as B
 
     noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    every_jump = B.tool_jumps
+    monkeypatch.setattr(B, "tool_jumps", lambda *args: [
+        (index, jump) for index, jump in every_jump(*args)
+        if jump.time_s > noisy.profile.segment("snug slowdown").end_s])
+    monkeypatch.setattr(B, "SHIFTS_S", (2e-4,))
     figure = B.bench_bound(noisy, "unknown_tool", end_s=B.figure_end_s(noisy))
     assert figure.window_start_s > figure.snug_s
     assert figure.max_error_before_snug_Nm() is None

@@ -13,13 +13,15 @@ control instant after snug is the first that can react) to the real reference an
 law stays at T(snug), and the max error is over both. A third figure, "unknown tool", has the
 sensors' noise in it: a controller knows the law but learns of each jump of the tool's
 acceleration (the corners of its profile) only from what it measures, so for every jump in the
-window it gives the same voltages to the real motion and to one whose jump comes LATER_BY_S
-later, until the two are told apart: the first control instant at which the two sequences of
-measurements (current, motor angle, transducer torque; the same voltages, so they differ only
-through the tool) are DETECTION_SIGMA standard deviations of the white sensor noise apart
-(their Mahalanobis distance). That is a model of a decision, not a theorem over all controllers:
-a controller that acts on less evidence is more often wrong, one that must be right in every
-run needs more; the figure is the worst jump's.
+window it gives the same voltages to the real motion and to the same motion with that jump
+moved earlier or later (SHIFTS_S, and LATER_BY_S later), each until the two are told apart: the
+first control instant at which the two sequences of measurements (current, motor angle,
+transducer torque; the same voltages, so they differ only through the tool) are
+DETECTION_SIGMA standard deviations of the white sensor errors apart (their Mahalanobis
+distance). Moving the jump both ways keeps its instant unknown to the voltages. That is a model
+of a decision, not a theorem over all controllers: a controller that acts on less evidence is
+more often wrong, one that must be right in every run needs more; the figure is the worst
+jump's.
 
 The plant is the exact engine's: `exact.discretise` of `exact.linear_model` gives, per physics
 step h, x[k+1] = Phi x[k] + gamma v[k] + g[k] with the tool forcing g[k]. The decision variables
@@ -42,6 +44,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -70,13 +73,16 @@ FIGURES = {
               "stays at T(snug)",
     "unknown_tool": "every step of the window, for a controller that learns of each jump of the "
                     "tool's acceleration only from its sensors: the same voltages for the real "
-                    "motion and for one whose jump comes later, until the two are told apart "
-                    f"at {DETECTION_SIGMA:g} standard deviations of the sensor noise",
+                    "motion and for the same motion with the jump moved earlier or later, each "
+                    f"until they are told apart at {DETECTION_SIGMA:g} standard deviations of "
+                    "the sensor noise",
 }
 """What each figure bounds: the max error over these steps."""
-METHODS = ("highs", "highs-ipm", "highs-ds")
-"""scipy's HiGHS, which picks dual simplex or interior point itself; where it stops without a
-status (badly scaled chains, stiff meshes) its interior point, then its dual simplex alone."""
+METHODS = ("highs-ipm", "highs", "highs-ds")
+"""scipy's HiGHS: its interior point (with crossover, so the optimum is a vertex: 5-10 times
+faster than the dual simplex on the unknown-tool figure's LPs with many alternatives); where it
+stops without a status, HiGHS's own choice, then its dual simplex alone (badly scaled chains,
+stiff meshes)."""
 REPORTED_UNTIL = "first stop"
 """Every figure jointsim reports (`bench_figures`: bound, check, design, the drivetrain
 comparison) ends with this segment. The snug kink and the jumps around it are where the figures
@@ -88,11 +94,28 @@ LEAD_S = 0.02
 UNANTICIPATED = ("causal", "unknown_tool")
 """The figures of a controller that does not know the future."""
 LATER_BY_S = 2e-3
-"""How much later the alternative motion's jump comes (s): longer than any detection."""
+"""How much later the last alternative motion's jump comes (s): longer than any detection."""
+SHIFTS_S = (1e-4, 2e-4, 3e-4, 5e-4, 8e-4, 1.2e-3)
+"""The unknown-tool figure's other alternatives move the jump by these, both ways (s; rounded
+to whole periods): from a period to about three times the time a jump takes to be told apart
+on the default bench, denser near the jump, where they bind (moving it by every period up to
+1 ms gives the same figure there, at 10 kHz in 2.5 times the time)."""
 TAIL_S = 3e-3
 """How long each jump's window goes on after the jump is told apart (s)."""
 JUMP_LEAD_S = 5e-3
 """How long before its jump each jump's window starts at the latest (s)."""
+
+
+@dataclass(frozen=True)
+class Alternative:
+    """A second tool motion a causal controller cannot tell from the first during the first
+    `shared_periods` periods: the LP gives both the same voltages there. `forcing` and
+    `counted` default to the first reference's; its error counts at its `counted` steps."""
+
+    offset: np.ndarray
+    shared_periods: int
+    forcing: np.ndarray | None = None
+    counted: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -102,13 +125,11 @@ class TrackingProblem:
 
     The error at step k is output_row @ x[k] + offset[k] (offset: the part that does not depend on
     x, e.g. minus the reference); it is bounded where `counted` is true. x_init: the state at k = 0
-    (a control instant; None: free, the LP chooses it, the same for both references, a
+    (a control instant; None: free, the LP chooses it, the same for every reference, a
     relaxation, so the result stays a lower bound); v_max_V: the voltage limit. n must be a
-    whole number of periods.
-
-    alternative_offset: a second reference a causal controller cannot tell from the first during
-    the first `shared_periods` periods; the LP then gives both the same voltages there and bounds
-    the max error over both (the solution's trajectory is the first's)."""
+    whole number of periods. `alternatives`: other references, each sharing the first's
+    voltages for its first periods; the LP bounds the max error over all of them (the
+    solution's trajectory is the first's)."""
 
     phi: np.ndarray
     gamma: np.ndarray
@@ -119,21 +140,14 @@ class TrackingProblem:
     substeps: int
     x_init: np.ndarray | None
     v_max_V: float
-    alternative_offset: np.ndarray | None = None
-    shared_periods: int = 0
-    alternative_forcing: np.ndarray | None = None
-    alternative_counted: np.ndarray | None = None
+    alternatives: tuple[Alternative, ...] = ()
 
     def references(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """(forcing, offset, counted) of the first reference and of the alternative, if any
-        (which has the first's forcing and counted steps unless it has its own)."""
-        first = (self.forcing, self.offset, self.counted)
-        if self.alternative_offset is None:
-            return [first]
-        return [first, (self.forcing if self.alternative_forcing is None
-                        else self.alternative_forcing, self.alternative_offset,
-                        self.counted if self.alternative_counted is None
-                        else self.alternative_counted)]
+        """(forcing, offset, counted) of the first reference and of every alternative."""
+        return [(self.forcing, self.offset, self.counted)] + [
+            (self.forcing if other.forcing is None else other.forcing, other.offset,
+             self.counted if other.counted is None else other.counted)
+            for other in self.alternatives]
 
 
 @dataclass(frozen=True)
@@ -200,8 +214,8 @@ def _scenario_rows(p: TrackingProblem, offset: np.ndarray, counted: np.ndarray, 
 
 def solve_tracking(p: TrackingProblem) -> TrackingSolution:
     """Solve the minimax LP: one block of variables [x_0 .. x_N, v_0 .. v_{N-1}] per reference
-    (the alternative's, if any, after the first's; its first shared_periods voltages equal to the
-    first's), then t."""
+    (the alternatives' after the first's, each with its first shared_periods voltages equal to
+    the first's), then t."""
     s, nx = p.substeps, len(p.phi)
     if len(p.forcing) % s:
         raise ValueError("the window must be a whole number of control periods")
@@ -212,21 +226,19 @@ def solve_tracking(p: TrackingProblem) -> TrackingSolution:
         blocks.append(_scenario_rows(p, offset, counted, maps[-1]))
     n_x, n_block = nx * (periods + 1), nx * (periods + 1) + periods
     n_var = len(blocks) * n_block + 1
-    eq = sparse.block_diag([block[0] for block in blocks], format="csr")
-    eq_rhs = np.concatenate([block[1] for block in blocks])
-    if len(blocks) == 2 and p.shared_periods:
-        shared = np.arange(p.shared_periods)
-        same = sparse.csr_matrix((np.r_[np.ones(len(shared)), -np.ones(len(shared))],
-                                  (np.tile(shared, 2), np.r_[n_x + shared,
-                                                             n_block + n_x + shared])),
-                                 shape=(len(shared), n_var - 1))
-        eq, eq_rhs = sparse.vstack([eq, same]), np.r_[eq_rhs, np.zeros(len(shared))]
-    if len(blocks) == 2 and p.x_init is None:  # one free start for both references
-        start = np.arange(nx)
-        same = sparse.csr_matrix((np.r_[np.ones(nx), -np.ones(nx)],
-                                  (np.tile(start, 2), np.r_[start, n_block + start])),
-                                 shape=(nx, n_var - 1))
-        eq, eq_rhs = sparse.vstack([eq, same]), np.r_[eq_rhs, np.zeros(nx)]
+    equal = [sparse.block_diag([block[0] for block in blocks], format="csr")]
+    for b, other in enumerate(p.alternatives, start=1):
+        # Its shared voltages, and where the start is free, its start: the first's.
+        columns = np.r_[n_x + np.arange(other.shared_periods),
+                        np.arange(nx) if p.x_init is None else np.zeros(0, int)].astype(int)
+        rows = np.arange(len(columns))
+        equal.append(sparse.csr_matrix(
+            (np.r_[np.ones(len(rows)), -np.ones(len(rows))],
+             (np.tile(rows, 2), np.r_[columns, b * n_block + columns])),
+            shape=(len(rows), n_var - 1)))
+    eq = sparse.vstack(equal, format="csr")
+    eq_rhs = np.concatenate([block[1] for block in blocks] + [np.zeros(m.shape[0])
+                                                              for m in equal[1:]])
     eq = sparse.hstack([eq, sparse.csr_matrix((eq.shape[0], 1))], format="csr")
     ub = sparse.block_diag([block[2] for block in blocks], format="csr")
     ub = sparse.hstack([ub, -np.ones((ub.shape[0], 1))], format="csr")
@@ -448,23 +460,23 @@ def _window(bench: Bench, lead_s: float, end_s: float, voltage_limit_V: float | 
 
 
 def _solve(window: _Window, figure: str, forcing: np.ndarray, offset: np.ndarray,
-           alternative: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-           shared_until_s: float = 0.0) -> BenchBound:
-    """The LP of one window, with an alternative (forcing, offset, counted) that shares its
-    voltages with the first reference for the periods computed at or before shared_until_s."""
+           alternatives: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = ()
+           ) -> BenchBound:
+    """The LP of one window, with alternatives (forcing, offset, counted, shared_until_s) that
+    share their voltages with the first reference for the periods computed at or before
+    shared_until_s."""
     bench, s = window.bench, window.substeps
     h = bench.run.timestep_s
     times = window.times
-    forcing_b, offset_b, counted_b = alternative if alternative else (None, None, None)
+    delay_s = bench.run.delay_samples * h * s
+    others = tuple(Alternative(offset=offset_b, forcing=forcing_b, counted=counted_b,
+                               shared_periods=_shared_periods(times[::s], until_s, delay_s))
+                   for forcing_b, offset_b, counted_b, until_s in alternatives)
     problem = TrackingProblem(phi=window.phi, gamma=window.gamma, forcing=forcing,
                               output_row=window.output, offset=offset,
                               counted=np.ones(len(times), bool), substeps=s,
                               x_init=window.x_init, v_max_V=window.v_max_V,
-                              alternative_offset=offset_b, alternative_forcing=forcing_b,
-                              alternative_counted=counted_b,
-                              shared_periods=_shared_periods(
-                                  times[::s], shared_until_s,
-                                  bench.run.delay_samples * h * s) if alternative else 0)
+                              alternatives=others)
     return BenchBound(figure=figure, solution=solve_tracking(problem),
                       window_start_s=window.k0 * h, window_end_s=window.k1 * h,
                       snug_s=bench.profile.segment("snug slowdown").end_s,
@@ -502,9 +514,8 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
         flat = ideal_torque(bench.law, bench.screw_inertia_kgm2,
                             np.minimum(angle, bench.law.snug_angle_rad), accel)
         alternative = (forcing, window.spring_tool_Nm_per_rad * angle - flat,
-                       np.ones(len(angle), bool))
-        return _solve(window, figure, forcing, offset, alternative,
-                      profile.segment("snug slowdown").end_s)
+                       np.ones(len(angle), bool), profile.segment("snug slowdown").end_s)
+        return _solve(window, figure, forcing, offset, [alternative])
     raise ValueError(f"unknown figure {figure!r}; choose among {', '.join(FIGURES)}")
 
 
@@ -594,35 +605,54 @@ def told_apart_at(window: _Window, first: tuple[np.ndarray, np.ndarray],
 def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_SIGMA
                        ) -> BenchBound:
     """The unknown-tool figure: for every jump of the tool's acceleration in the window, the
-    LP with an alternative motion whose jump comes LATER_BY_S later, sharing the voltages
-    computed until the sensors tell the two apart; the alternative's error counts while the
-    voltages are shared (after that the controller knows which motion it has). The window of
-    each jump ends TAIL_S after that instant. The figure is the worst jump's; `jumps` of the
-    result lists every jump and when it is told apart. A jump more than JUMP_LEAD_S after the
-    window's start has its LP start JUMP_LEAD_S before it, in a free state (a relaxation), so
-    that a long first stage (the soft joint's) does not make the LPs long."""
+    LP with the same motion with that jump moved (`jump_shifts`): each alternative shares the
+    voltages computed until the sensors tell it from the real motion, and its error counts
+    while it does (after that the controller knows which motion it has). With the jump moved
+    both ways (SHIFTS_S), the voltages cannot anticipate the jump's instant: a controller that
+    brakes as soon as the jump may have come brakes for the motions whose jump comes later
+    too. (With one alternative, the jump LATER_BY_S later, the LP could brake at half the rate
+    exactly from the real jump's instant on, knowing when it would come.) The window of each
+    jump ends TAIL_S after the last alternative is told apart. The figure is the worst
+    jump's; `jumps` of the result lists every jump and when it is told from the same jump
+    LATER_BY_S later. A jump more than
+    JUMP_LEAD_S after the window's start has its LP start JUMP_LEAD_S before the earliest
+    alternative's, in a free state (a relaxation), so that a long first stage (the soft
+    joint's) does not make the LPs long."""
     profile = window.bench.profile
     worst, jumps = None, []
     forcing, offset, angle = window.reference(profile)
     period = window.bench.run.timestep_s * window.substeps
     delay = window.bench.run.delay_samples * period
     for index, jump in tool_jumps(profile, window.k0 * window.bench.run.timestep_s, end_s):
-        alternative = later_jump(profile, index, LATER_BY_S)
-        forcing_b, offset_b, angle_b = window.reference(alternative)
-        told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
-        jump = replace(jump, told_apart_s=told)
+        shifts = jump_shifts(profile, index, period)
+        alternatives = []
+        for shift in shifts:
+            forcing_b, offset_b, angle_b = window.reference(later_jump(profile, index, shift))
+            told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
+            alternatives.append((forcing_b, offset_b, told))
+        jump = replace(jump, told_apart_s=alternatives[-1][2])
         jumps.append(jump)
-        short = window.started_at(jump.time_s - JUMP_LEAD_S).ended_at(
-            min(told, jump.time_s + LATER_BY_S) + TAIL_S)
+        last_told = max(min(told, jump.time_s + LATER_BY_S) for *_, told in alternatives)
+        short = window.started_at(jump.time_s + min(shifts) - JUMP_LEAD_S).ended_at(
+            last_told + TAIL_S)
         steps = slice(short.k0 - window.k0, short.k1 - window.k0)
-        counted = short.times <= told + delay + 1e-12
-        bound = _solve(short, "unknown_tool", forcing[steps], offset[steps],
-                       (forcing_b[steps], offset_b[steps], counted), told - 1e-9)
+        shared = [(forcing_b[steps], offset_b[steps], short.times <= told + delay + 1e-12,
+                   told - 1e-9) for forcing_b, offset_b, told in alternatives]
+        bound = _solve(short, "unknown_tool", forcing[steps], offset[steps], shared)
         if worst is None or bound.solution.max_error > worst.solution.max_error:
             worst = replace(bound, worst_jump=f"{jump.segment} begins at {jump.time_s:.4f} s")
     if worst is None:
         raise ScenarioError("bound: the tool's acceleration does not jump in the window")
     return replace(worst, jumps=tuple(jumps))
+
+
+def jump_shifts(profile: SpeedProfile, index: int, period_s: float) -> list[float]:
+    """How far the alternatives move the jump at the end of segment `index` (s): SHIFTS_S
+    both ways in whole periods (earlier only while the segment still lasts), then LATER_BY_S
+    (last: the motion whose jump has not come when the sensors tell)."""
+    later = sorted({max(1, round(shift / period_s)) * period_s for shift in SHIFTS_S})
+    room = profile.segments[index].duration_s
+    return [-shift for shift in reversed(later) if shift < room] + later + [LATER_BY_S]
 
 
 def cmd_bound(args: argparse.Namespace) -> int:
