@@ -12,6 +12,7 @@ from jointsim.controllers import build_controller
 from jointsim.controllers.chain import BenchChain, bench_layout
 from jointsim.controllers.design import zoh
 from jointsim.controllers.lqg import LQGParams
+from jointsim.controllers.preview import PreviewParams
 from jointsim.io.runs import run_bench
 from jointsim.io.scenario import build_bench, load_scenario
 from jointsim.physics.drivetrain import load_drivetrain, tendon_coefficients
@@ -200,7 +201,34 @@ def test_a_parameter_that_is_zero_in_the_start_is_not_searched():
     start = LQGParams(tool_accel_decay_per_s=0.0, feedforward_jerk_psd=0.0, jump_sigma=0.0)
     names = design.searched_names(start)
     assert not {"tool_accel_decay_per_s", "feedforward_jerk_psd", "jump_sigma"} & set(names)
-    assert set(design.searched_names(LQGParams())) == set(design.SEARCHED)
+    assert set(design.searched_names(LQGParams())) == set(design.SEARCHED) - {"horizon_s"}
+    assert set(design.searched_names(PreviewParams())) == set(design.SEARCHED)
     problem = design.Problem({}, {}, [], names)
     logs = np.array([math.log(getattr(start, name)) for name in names])
     assert problem.params(start, logs) == start
+
+
+def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_path):
+    """`jointsim design --controller preview`: the search varies preview's horizon with lqg's
+    weights, the report says what it searched, and the scenario it writes runs preview with
+    the designed values, whose R0 / R1 on MuJoCo are the report's check."""
+    import json
+    import tomllib
+
+    out = tmp_path / "d"
+    sets = [arg for setting in SHORT for arg in ("--set", setting)]
+    assert cli.main(["design", str(MODELS / "test_joint.xml"), "--controller", "preview",
+                     "--rate", "10000", "--evaluations", "2", "--seeds", "1", "--corners", "0",
+                     "--profiles", "scenario", "--no-bound", "--out", str(out), *sets]) == 0
+    report = json.loads((out / "design.json").read_text())
+    assert report["controller"] == "preview" and "horizon_s" in report["searched"]
+    assert report["designed"]["horizon_s"] > 0.0 and report["bounds"] == []
+    written = tomllib.loads((out / "scenario.toml").read_text())
+    assert written["controller"]["name"] == "preview"
+    assert written["controller"]["preview"]["horizon_s"] == report["designed"]["horizon_s"]
+    scenario = load_scenario(out / "scenario.toml", ['run.engine="mujoco"'])
+    assert scenario.controller == "preview"
+    metrics = run_bench(scenario, build_bench(scenario)).metrics
+    check = report["mujoco_check"]
+    assert metrics["max_torque_error_after_snug_Nm"] == pytest.approx(
+        check["max_torque_error_after_snug_Nm"], rel=1e-9)

@@ -280,13 +280,17 @@ def _add_size(commands: argparse._SubParsersAction) -> None:
 
 
 def _add_design(commands: argparse._SubParsersAction) -> None:
-    design = _subparser(commands, "design", "design lqg for a drivetrain, joint and timing",
-                        "Choose lqg's LQ weights, estimator tool model and kink smoothing by "
+    design = _subparser(commands, "design", "design lqg (or preview) for a drivetrain, joint "
+                        "and timing",
+                        "Choose lqg's LQ weights, estimator tool model and kink smoothing (and "
+                        "preview's horizon) by "
                         "minimising the worst max torque error (R0 and R1) over noise seeds, "
                         "the +-10 % model-error corners and three tool profiles, on the exact "
                         "engine where the drivetrain is linear (studies/design.py); check the "
                         "winner on MuJoCo and print the physical bound beside it.")
     design.add_argument("drivetrain", help="drivetrain MJCF (.xml)")
+    design.add_argument("--controller", default="lqg", choices=("lqg", "preview"),
+                        help="the controller designed (default lqg)")
     design.add_argument("--joint", default=None, choices=JOINTS, help="joint law")
     design.add_argument("--rate", type=float, default=None,
                         help="control rate, Hz (default: the scenario's, 20000)")
@@ -301,6 +305,9 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
                              "rpm), accelerating (snug after 250 -> 400 rpm)")
     design.add_argument("--corners", type=int, default=16,
                         help="how many of the worst model-error corners the search keeps")
+    design.add_argument("--no-bound", action="store_true",
+                        help="do not compute the physical bound (its linear programs take "
+                             "5-30 s)")
     design.add_argument("--out", type=Path, default=None,
                         help="output folder (default: runs/design-<label>/); must be new or "
                              "empty")

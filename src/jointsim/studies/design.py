@@ -1,9 +1,10 @@
-"""`jointsim design DRIVETRAIN.xml`: the lqg controller designed for a drivetrain, joint and timing.
+"""`jointsim design DRIVETRAIN.xml`: lqg (or preview) designed for a drivetrain, joint and timing.
 
 What `scripts/tune_controllers.py` did by hand for the default bench, automatically for any: the
 LQ weights, the estimator's tool and disturbance models, the kink smoothing and the tool-jump
-detector's threshold and precision (`SEARCHED`) are chosen to minimise the worst max torque
-error, max(R0, R1) in Nm, over a set of cases:
+detector's threshold and precision, and preview's horizon (`SEARCHED`; `--controller preview`
+designs preview, lqg with the LQ tracker's look along the law) are chosen to minimise the worst
+max torque error, max(R0, R1) in Nm, over a set of cases:
 - tool profiles (`PROFILES`): the scenario's, a faster one (1000/400 rpm) and one where snug
   follows an acceleration (250 -> 400 rpm) instead of the default's slow-down; a profile the
   motor cannot drive at all (`jointsim check`'s quasi-static verdict) is left out, with a note;
@@ -14,14 +15,14 @@ error, max(R0, R1) in Nm, over a set of cases:
   every case and every corner, and the best of them (or the start, if none beats it) wins.
 
 The search is Nelder-Mead (scipy, derivative-free) in the logarithms of the searched values,
-from the scenario's own [controller.lqg] (the defaults unless given), within `evaluations`
+from the scenario's own [controller.<name>] (the defaults unless given), within `evaluations`
 designs; each design is one full run per case on the exact engine (`run.engine = "exact"`) when
 the drivetrain is linear, otherwise on MuJoCo. A case that diverges or fails scores
 FAILED_SCORE_NM or more (more the earlier it stops). The winner is then run on MuJoCo (the
 scenario's profile, seed 0) and the physical bound (`studies/bound.py`, with and without
 anticipation) is printed beside it.
 
-Output folder: `scenario.toml` (the scenario with the designed [controller.lqg]; `jointsim run
+Output folder: `scenario.toml` (the scenario with the designed [controller.<name>]; `jointsim run
 DIR/scenario.toml` runs it), `design.json` (every case's errors for the start and the winner,
 the search history, the MuJoCo check, the bounds) and `design.txt` (the printed report).
 """
@@ -39,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from jointsim.controllers import build_controller
+from jointsim.controllers import CONTROLLERS, build_controller
 from jointsim.controllers.lqg import LQGParams
 from jointsim.engines.simulation import Bench
 from jointsim.errors import EXIT_OK, DesignError, JointsimError, OutputError, ScenarioError
@@ -80,10 +81,14 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "kink_smoothing_rad": (1e-4, 0.1),
     "jump_sigma": (3.0, 30.0),
     "jump_precision_rad_s2": (100.0, 1e4),
+    "horizon_s": (5e-4, 2e-2),
 }
-"""The lqg parameters searched and the range (their units) each is kept in. One that is 0 in
-the starting weights (a random-walk tool model, no feedforward filter of its own, no tool-jump
-detector) is a choice of structure, kept as it is (`searched_names`)."""
+"""The parameters searched and the range (their units) each is kept in (`horizon_s`: preview's
+only). One that is 0 in the starting weights (a random-walk tool model, no feedforward filter
+of its own, no tool-jump detector, no preview) is a choice of structure, kept as it is
+(`searched_names`)."""
+DESIGNED = ("lqg", "preview")
+"""The controllers `jointsim design` designs."""
 
 FAILED_SCORE_NM = 10.0
 """The least score of a case that diverged or failed (Nm)."""
@@ -104,12 +109,14 @@ class DesignCase:
 
 @dataclass
 class Problem:
-    """The benches the design runs (one per profile, built once) and its cases."""
+    """The benches the design runs (one per profile, built once), its cases and the controller
+    it designs (DESIGNED)."""
 
     scenarios: dict[str, Scenario]
     benches: dict[str, Bench]
     cases: list[DesignCase]
     searched: tuple[str, ...]
+    controller: str = "lqg"
 
     def params(self, start: LQGParams, logs: np.ndarray) -> LQGParams:
         """The start with the searched values set from their logarithms (kept in range)."""
@@ -122,9 +129,9 @@ class Problem:
 
 
 def searched_names(start: LQGParams) -> tuple[str, ...]:
-    """The SEARCHED parameters the search varies from `start`: those not 0 there (it searches
-    logarithms)."""
-    return tuple(name for name in SEARCHED if getattr(start, name) > 0.0)
+    """The SEARCHED parameters the search varies from `start`: those it has that are not 0
+    there (it searches logarithms)."""
+    return tuple(name for name in SEARCHED if getattr(start, name, 0.0) > 0.0)
 
 
 def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Sequence[str]
@@ -147,7 +154,7 @@ def run_case(problem: Problem, params: LQGParams, case: DesignCase,
         context = bench.controller.context
         if case.corner:
             context = replace(context, plant=context.plant.scaled(**corner_factors(case.corner)))
-        designs[case.corner] = build_controller("lqg", params, context)
+        designs[case.corner] = build_controller(problem.controller, params, context)
     sensors = SensorModel(scenario.sensors, np.random.default_rng(case.seed))
     run = replace(bench, controller=designs[case.corner], sensors=sensors)
     metrics = run_bench(scenario, run).metrics
@@ -285,8 +292,8 @@ def _drivable(source: Path, user: Sequence, profile: str, report: Callable[[str]
 
 def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
                   start: LQGParams, searched: Sequence[str],
-                  report: Callable[[str], None], profiles: Sequence[str] = tuple(PROFILES)
-                  ) -> tuple[Problem, list[dict[str, Any]]]:
+                  report: Callable[[str], None], profiles: Sequence[str] = tuple(PROFILES),
+                  controller: str = "lqg") -> tuple[Problem, list[dict[str, Any]]]:
     """The problem, with the `corners` worst corners of the start kept (and their rows)."""
     probe = load_scenario(source, list(user))
     engine = _engine_for(probe.drivetrain)
@@ -297,7 +304,7 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
     seed = probe.run.seed
     cases = [DesignCase(profile, s) for profile in profiles for s in range(seeds)]
     everything = [DesignCase("scenario", seed, corner_label(c)) for c in CORNERS]
-    problem = Problem(scenarios, benches, cases, tuple(searched))
+    problem = Problem(scenarios, benches, cases, tuple(searched), controller)
     if corners == 0:
         return problem, []
     rows = evaluate(problem, start, everything)
@@ -356,15 +363,16 @@ def cmd_design(args: argparse.Namespace) -> int:
         lines.append(text)
         print(text, flush=True)
 
-    start = probe.controller_params if probe.controller == "lqg" else LQGParams()
-    say(f"jointsim design: lqg for {run_label(probe)} (drivetrain {probe.drivetrain.name}, "
+    name = args.controller
+    start = probe.controller_params if probe.controller == name else CONTROLLERS[name][0]()
+    say(f"jointsim design: {name} for {run_label(probe)} (drivetrain {probe.drivetrain.name}, "
         f"delay {probe.run.delay_samples} sample)")
-    profiles = [name.strip() for name in args.profiles.split(",") if name.strip()]
+    profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     searched = searched_names(start)
     problem, corner_rows = build_problem(source, user, args.seeds, args.corners, start,
-                                         searched, say, profiles)
+                                         searched, say, profiles, name)
     engine = problem.scenarios["scenario"].run.engine
-    kept = [name for name in SEARCHED if name not in searched]
+    kept = [key for key in SEARCHED if key not in searched and hasattr(start, key)]
     say(f"  {len(problem.cases)} cases per design on the {engine} engine; searching "
         f"{', '.join(searched)}" + (f" ({', '.join(kept)}: 0, kept)" if kept else ""))
     _, history = design(problem, start, args.evaluations, say)
@@ -378,8 +386,9 @@ def cmd_design(args: argparse.Namespace) -> int:
     mujoco = replace(problem.scenarios["scenario"],
                      run=replace(problem.scenarios["scenario"].run, engine="mujoco"))
     check = run_bench(mujoco, replace(build_bench(mujoco), controller=build_controller(
-        "lqg", best, problem.benches["scenario"].controller.context))).metrics
-    bounds, why = _bounds(problem.benches["scenario"]) if engine == "exact" else \
+        name, best, problem.benches["scenario"].controller.context))).metrics
+    bounds, why = ([], "not computed (--no-bound)") if args.no_bound else \
+        _bounds(problem.benches["scenario"]) if engine == "exact" else \
         ([], "needs a linear drivetrain (jointsim bound)")
     for line in _table(start_rows, "starting weights:") + _table(best_rows, "designed weights:"):
         say(line)
@@ -391,13 +400,13 @@ def cmd_design(args: argparse.Namespace) -> int:
         say(f"  physical bound {knows} ({bound['figure']}): {bound['bound_Nm']:.4f} Nm")
     if not bounds:
         say(f"  physical bound: {why}")
-    section = {"controller": {"name": "lqg", "lqg": to_mapping(best)}}
+    section = {"controller": {"name": name, name: to_mapping(best)}}
     say("  designed section:\n" + to_toml(section).rstrip())
     out.mkdir(parents=True, exist_ok=True)
-    designed = replace(probe, controller="lqg", controller_params=best)
+    designed = replace(probe, controller=name, controller_params=best)
     (out / "scenario.toml").write_text(resolved_toml(designed))
     report = {"drivetrain": str(probe.drivetrain), "label": run_label(probe), "engine": engine,
-              "searched": list(SEARCHED),
+              "controller": name, "searched": list(searched),
               "profiles": {k: list(PROFILES[k]) for k in problem.scenarios},
               "start": to_mapping(start), "designed": to_mapping(best),
               "corners_with_start": corner_rows, "start_rows": start_rows,
