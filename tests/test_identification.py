@@ -1,7 +1,7 @@
 """The motor fit (controllers/identification.py) against a bench integrated by solve_ivp with
 known parameters, and in the loop: lqg designed 10 % off recovers the plant's parameters and
-most of its accuracy, where the fit is refused it says why, and it is the same whatever the
-run's chunking."""
+most of its accuracy, behind a gear the circuit alone gives k_m, R and L, and it is the same
+whatever the run's chunking."""
 
 from pathlib import Path
 
@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 import scipy.integrate
 
-from jointsim.controllers.identification import FITTED, applied_voltages, fit_motor
+from jointsim.controllers.identification import (
+    CIRCUIT_FITTED,
+    FITTED,
+    applied_voltages,
+    fit_motor,
+)
 from jointsim.engines.simulation import simulate
 from jointsim.io.runs import run_bench
 from jointsim.io.scenario import build_bench, load_scenario
@@ -20,7 +25,7 @@ TRUE = {"rotor_inertia_kgm2": 1.5e-3, "torque_constant_Nm_per_A": 0.8, "resistan
         "inductance_H": 3e-3}
 FRICTION_NMS, SPRING_NM_PER_RAD = 2e-3, 600.0
 WORST_CORNER = {"rotor_inertia_kgm2": 1.1, "torque_constant_Nm_per_A": 0.9}
-THREE_MASS = Path(__file__).parents[1] / "models" / "drivetrains" / "three_mass" / "three_mass.xml"
+GEAR_STAGE = Path(__file__).parents[1] / "models" / "drivetrains" / "gear_stage" / "gear_stage.xml"
 TEN_KHZ_DELAYED = ["run.control_rate_Hz=10000", "run.delay_samples=1", 'run.engine="exact"']
 
 
@@ -57,6 +62,23 @@ def test_the_fit_recovers_the_parameters_of_an_independently_integrated_bench(de
     for name, value, error in zip(FITTED, fit.values, fit.relative_errors, strict=True):
         assert error < 0.02, name
         assert abs(value / TRUE[name] - 1.0) < max(4.0 * error, 2e-3), name
+
+
+def test_the_circuit_alone_gives_k_m_r_l_and_reads_the_speed_after_the_gear():
+    """Where the rotor's load is not measured, the circuit equation with k_m a third unknown:
+    the same independently integrated bench, J_m not fitted; the motor speed measured on a
+    joint behind a gear of ratio n is the motor's / n, so the same history read as geared
+    gives k_m / n."""
+    history = _bench_history(1)
+    fit = fit_motor(history, PERIOD_S, 1, 1e3, FRICTION_NMS, window=5, load_measured=False)
+    assert fit.names == CIRCUIT_FITTED and "rotor_inertia_kgm2" not in fit.as_parameters()
+    for name, value, error in zip(fit.names, fit.values, fit.relative_errors, strict=True):
+        assert error < 0.02, name
+        assert abs(value / TRUE[name] - 1.0) < max(4.0 * error, 2e-3), name
+    geared = fit_motor(history, PERIOD_S, 1, 1e3, FRICTION_NMS, window=5, load_measured=False,
+                       gear_ratio=4.0)
+    assert geared.values[0] == pytest.approx(fit.values[0] / 4.0, rel=1e-12)
+    assert geared.values[1:] == fit.values[1:]
 
 
 def test_the_fit_reads_the_commands_with_the_computation_delay():
@@ -96,10 +118,28 @@ def test_lqg_designed_off_fits_the_plant_and_meets_r1_at_the_worst_corner():
     assert fitted["max_torque_error_after_snug_Nm"] < 0.5
 
 
-def test_a_fit_on_a_chain_drivetrain_is_refused_with_the_reason():
-    scenario = load_scenario(THREE_MASS, overrides=TEN_KHZ_DELAYED)
-    metrics = run_bench(scenario, build_bench(scenario)).metrics
-    assert metrics["identification"].startswith("not fitted: the transducer")
+def test_behind_a_gear_the_circuit_fit_finds_the_motor_and_rescues_the_worst_corner():
+    """gear_stage (ratio 4, compliant mesh: the full-chain design) at 10 kHz with the delay,
+    lqg designed at its worst corner: the circuit fit finds k_m, R and L of the file's motor
+    within 2 %, leaves J_m as believed, and the redesign brings R1 from above 0.5 Nm to
+    below."""
+    corner = {"rotor_inertia_kgm2": 1.1, "resistance_ohm": 1.1, "inductance_H": 0.9,
+              "torque_constant_Nm_per_A": 0.9}
+    runs = {}
+    for identify_s in (0.0, 0.05):
+        scenario = load_scenario(GEAR_STAGE, overrides=[
+            *TEN_KHZ_DELAYED, f"controller.lqg.identify_s={identify_s}"])
+        bench = build_bench(scenario)
+        truth = bench.drivetrain.parameters()
+        redesign(bench, scenario.controller, scenario.controller_params, corner)
+        runs[identify_s] = run_bench(scenario, bench).metrics
+    fitted = runs[0.05]
+    assert fitted["identification"] == "applied"
+    assert "identified_rotor_inertia_kgm2" not in fitted
+    for name in CIRCUIT_FITTED:
+        assert fitted[f"identified_{name}"] == pytest.approx(getattr(truth, name), rel=0.02)
+    assert runs[0.0]["max_torque_error_after_snug_Nm"] > 0.5
+    assert fitted["max_torque_error_after_snug_Nm"] < 0.5
 
 
 def test_the_redesign_does_not_depend_on_how_the_run_is_chunked():

@@ -414,12 +414,12 @@ def summary(result: RunResult) -> str:
 def _identification_line(m: dict) -> str:
     """What the controller's motor fit found and whether it redesigned on it."""
     line = f"  motor fit at {m['identified_at_s'] * 1e3:g} ms: {m['identification']}"
-    if "identified_rotor_inertia_kgm2" in m:
-        line += (f" (J_m {m['identified_rotor_inertia_kgm2']:.4g} kg m^2, k_m "
-                 f"{m['identified_torque_constant_Nm_per_A']:.4g} Nm/A, R "
-                 f"{m['identified_resistance_ohm']:.4g} ohm, L "
-                 f"{m['identified_inductance_H'] * 1e3:.4g} mH)")
-    return line
+    shown = [f"{label} {m[key] * scale:.4g} {unit}" for key, label, scale, unit in (
+        ("identified_rotor_inertia_kgm2", "J_m", 1.0, "kg m^2"),
+        ("identified_torque_constant_Nm_per_A", "k_m", 1.0, "Nm/A"),
+        ("identified_resistance_ohm", "R", 1.0, "ohm"),
+        ("identified_inductance_H", "L", 1e3, "mH")) if key in m]
+    return line + (f" ({', '.join(shown)})" if shown else "")
 
 
 def _tool_lines(m: dict) -> list[str]:

@@ -17,6 +17,11 @@ between samples), v the voltage the drive applied (the command clamped to the li
 each period, one period later with a computation delay), b_m the believed viscous friction. The
 rotor equation is solved first; its k_m is the back-emf constant of the circuit's. It holds where
 the transducer's torque is the rotor's whole load: a two-mass drivetrain without gear.
+
+Elsewhere (a gear, a chain of masses, the transducer away from the tool) the rotor's load is not
+measured, but the circuit does not see it: the circuit equation alone, with k_m a third unknown
+(the back-emf of the rotor joint's speed, gear x k_m), gives k_m, R and L; J_m is left as
+believed (`CIRCUIT_FITTED`).
 """
 
 from __future__ import annotations
@@ -29,7 +34,9 @@ from jointsim.controllers.base import MEASUREMENT_ORDER
 from jointsim.physics.drivetrain import DrivetrainParameters
 
 FITTED = ("rotor_inertia_kgm2", "torque_constant_Nm_per_A", "resistance_ohm", "inductance_H")
-"""The DrivetrainParameters fields the fit gives, in MotorFit's order."""
+"""The DrivetrainParameters fields the fit gives where the rotor's load is measured."""
+CIRCUIT_FITTED = FITTED[1:]
+"""The fields the circuit alone gives (any drivetrain)."""
 
 _CURRENT, _SPEED, _TORQUE = (MEASUREMENT_ORDER.index(name) for name in
                              ("current_A", "motor_speed_rad_s", "spring_torque_Nm"))
@@ -37,15 +44,17 @@ _CURRENT, _SPEED, _TORQUE = (MEASUREMENT_ORDER.index(name) for name in
 
 @dataclass(frozen=True)
 class MotorFit:
-    """The fitted parameters (SI: kg m^2, Nm/A, ohm, H, in FITTED's order) and the relative
-    standard error of each (its least-squares standard deviation over its value)."""
+    """The fitted parameters (SI, the DrivetrainParameters fields `names`: FITTED or
+    CIRCUIT_FITTED) and the relative standard error of each (its least-squares standard
+    deviation over its value)."""
 
-    values: tuple[float, float, float, float]
-    relative_errors: tuple[float, float, float, float]
+    values: tuple[float, ...]
+    relative_errors: tuple[float, ...]
+    names: tuple[str, ...] = FITTED
 
     def as_parameters(self) -> dict[str, float]:
         """The fit as DrivetrainParameters fields."""
-        return dict(zip(FITTED, self.values, strict=True))
+        return dict(zip(self.names, self.values, strict=True))
 
     def ratios(self, believed: DrivetrainParameters) -> dict[str, float]:
         """Each fitted value over the one `believed` has."""
@@ -77,10 +86,13 @@ def _least_squares(columns: np.ndarray, target: np.ndarray) -> tuple[np.ndarray,
 
 
 def fit_motor(history: np.ndarray, period_s: float, delay_samples: int, voltage_limit_V: float,
-              damping_Nms_per_rad: float, window: int) -> MotorFit | None:
+              damping_Nms_per_rad: float, window: int, load_measured: bool = True,
+              gear_ratio: float = 1.0) -> MotorFit | None:
     """Fit J_m, k_m, R, L to `history` (one row per control sample: the measurement in
-    MEASUREMENT_ORDER, then the voltage command in V) over windows of `window` samples; None
-    when there are fewer than four windows."""
+    MEASUREMENT_ORDER, then the voltage command in V) over windows of `window` samples; where
+    the transducer's torque is not the rotor's whole load (not `load_measured`), k_m, R, L from
+    the circuit alone (the motor speed measured on the rotor joint, after the actuator's
+    `gear_ratio`). None when there are fewer than four windows."""
     applied = applied_voltages(history[:, len(MEASUREMENT_ORDER)], delay_samples,
                                voltage_limit_V)
     starts = np.arange(delay_samples, history.shape[0] - window, window)
@@ -95,6 +107,12 @@ def fit_motor(history: np.ndarray, period_s: float, delay_samples: int, voltage_
     def over(integral: np.ndarray) -> np.ndarray:
         return integral[ends] - integral[starts]
 
+    if not load_measured:
+        circuit, errors = _least_squares(  # [R, L, gear k_m]
+            np.column_stack([over(charge), current[ends] - current[starts], over(angle)]),
+            over(volt_seconds))
+        return MotorFit((float(circuit[2] / gear_ratio), *(float(v) for v in circuit[:2])),
+                        (float(errors[2]), *(float(e) for e in errors[:2])), CIRCUIT_FITTED)
     rotor, rotor_errors = _least_squares(  # [J_m, k_m]
         np.column_stack([speed[ends] - speed[starts], -over(charge)]),
         -over(impulse) - damping_Nms_per_rad * over(angle))

@@ -75,7 +75,7 @@ from jointsim.controllers.design import (
     smoothed_derivatives,
     zoh,
 )
-from jointsim.controllers.identification import FITTED, MotorFit, fit_motor
+from jointsim.controllers.identification import MotorFit, fit_motor
 from jointsim.controllers.jumps import (
     jump_block,
     jump_block_size,
@@ -175,10 +175,11 @@ class LQGParams:
                                            doc="the tool-jump detector's filter: the "
                                                "circuit's voltage error's")
     identify_s: float = param(0.05, unit="s", lo=0.0, hi=1e3,
-                              doc="fit the motor's J_m, k_m, R and L to the samples of the "
-                                  "run's first identify_s seconds and redesign on them once "
-                                  "(controllers/identification.py; 0: keep the believed "
-                                  "model; two-mass drivetrains without gear only)")
+                              doc="fit the motor's J_m, k_m, R and L (k_m, R and L where "
+                                  "the transducer's torque is not the rotor's whole load) to "
+                                  "the samples of the run's first identify_s seconds and "
+                                  "redesign on them once (controllers/identification.py; 0: "
+                                  "keep the believed model)")
     identify_window_s: float = param(5e-4, unit="s", lo=0.0, lo_open=True, hi=1.0,
                                      doc="the motor fit's integration window")
     identify_tolerance: float = param(0.03, lo=0.0, lo_open=True, hi=1.0,
@@ -580,7 +581,8 @@ class LQGController(KernelController):
 
     def adapt(self, history: np.ndarray) -> np.ndarray | None:
         """Fit the motor to `history` and, where the fit is sound, go on as this controller
-        designed with the fitted J_m, k_m, R and L (its estimates carry over)."""
+        designed with the fitted J_m, k_m, R and L (or k_m, R and L; its estimates carry
+        over)."""
         context = self.context
         fit, refusal = self._motor_fit(history)
         self.adaptation = {"identified_at_s": history.shape[0] * context.period_s,
@@ -602,15 +604,16 @@ class LQGController(KernelController):
     def _motor_fit(self, history: np.ndarray) -> tuple[MotorFit | None, str]:
         """The fit and, where it is not to be used, why not ('' where it is)."""
         believed, period = self.context.plant, self.context.period_s
-        if self.full_model or believed.gear_ratio != 1.0 or not believed.transducer_at_tool:
-            return None, "not fitted: the transducer's torque is not the rotor's only load"
+        load_measured = not self.full_model and believed.gear_ratio == 1.0 and \
+            believed.transducer_at_tool
         fit = fit_motor(history, period, self.context.delay_samples, believed.voltage_limit_V,
                         believed.rotor_damping_Nms_per_rad,
-                        max(1, round(self.params.identify_window_s / period)))
+                        max(1, round(self.params.identify_window_s / period)),
+                        load_measured, believed.gear_ratio)
         if fit is None:
             return None, "not fitted: too few samples"
         ratios = fit.ratios(believed)
-        for name, error in zip(FITTED, fit.relative_errors, strict=True):
+        for name, error in zip(fit.names, fit.relative_errors, strict=True):
             if not error <= self.params.identify_tolerance:
                 return fit, f"not used: {name} fitted to {100 * error:.2g} % only"
             if not 0.5 <= ratios[name] <= 2.0:
