@@ -167,6 +167,15 @@ def test_a_failed_run_scores_worse_the_earlier_it_stops():
     assert design.score(early, 0.5) > design.score(late, 0.5) >= design.FAILED_SCORE_NM
 
 
+def test_the_r1_objective_scores_after_snug_only():
+    before_worse = {"status": "completed", "sim_time_s": 0.5,
+                    "max_torque_error_after_snug_Nm": 0.3, "max_torque_error_before_snug_Nm": 0.7}
+    assert design.score(before_worse, 0.5) == 0.7
+    assert design.score(before_worse, 0.5, "r1") == 0.3
+    diverged = dict(before_worse, status="diverged", sim_time_s=0.25)
+    assert design.score(diverged, 0.5, "r1") >= design.FAILED_SCORE_NM
+
+
 @pytest.mark.parametrize("option", [["--evaluations", "0"], ["--corners", "17"],
                                     ["--seeds", "0"]])
 def test_design_refuses_bad_options(option, tmp_path, capsys):
@@ -211,7 +220,8 @@ def test_a_parameter_that_is_zero_in_the_start_is_not_searched():
 def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_path):
     """`jointsim design --controller preview`: the search varies preview's horizon with lqg's
     weights, the report says what it searched, and the scenario it writes runs preview with
-    the designed values, whose R0 / R1 on MuJoCo are the report's check."""
+    the designed values, whose R0 / R1 on MuJoCo are the report's check; with --objective r1
+    a case scores its R1 alone."""
     import json
     import tomllib
 
@@ -219,9 +229,12 @@ def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_pat
     sets = [arg for setting in SHORT for arg in ("--set", setting)]
     assert cli.main(["design", str(MODELS / "test_joint.xml"), "--controller", "preview",
                      "--rate", "10000", "--evaluations", "2", "--seeds", "1", "--corners", "0",
-                     "--profiles", "scenario", "--no-bound", "--out", str(out), *sets]) == 0
+                     "--profiles", "scenario", "--no-bound", "--objective", "r1",
+                     "--out", str(out), *sets]) == 0
     report = json.loads((out / "design.json").read_text())
     assert report["controller"] == "preview" and "horizon_s" in report["searched"]
+    assert report["objective"] == "R1"
+    assert all(row["score_Nm"] == row["R1_Nm"] for row in report["designed_rows"])
     assert report["designed"]["horizon_s"] > 0.0 and report["bounds"] == []
     written = tomllib.loads((out / "scenario.toml").read_text())
     assert written["controller"]["name"] == "preview"
@@ -232,3 +245,20 @@ def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_pat
     check = report["mujoco_check"]
     assert metrics["max_torque_error_after_snug_Nm"] == pytest.approx(
         check["max_torque_error_after_snug_Nm"], rel=1e-9)
+
+
+@pytest.mark.parametrize("name", ["direct_drive", "three_mass"])
+def test_shipped_designed_scenarios_run_every_seed_they_were_designed_for(name):
+    """The scenarios with lqg designed for a drivetrain load it by its relative path, run the
+    designed weights (not the defaults) and complete in both design seeds, within R2 and
+    with R1 in the range their design reached (about 0.7 Nm; the default weights diverge or
+    reach 0.9 Nm there)."""
+    path = MODELS / "scenarios" / f"{name}_two_stage_hard.toml"
+    for seed in (0, 1):
+        scenario = load_scenario(path, [f"run.seed={seed}", 'run.engine="exact"'])
+        assert scenario.drivetrain.name == f"{name}.xml"
+        assert scenario.controller_params != LQGParams()
+        metrics = run_bench(scenario, build_bench(scenario)).metrics
+        assert metrics["status"] == "completed"
+        assert metrics["max_torque_error_after_snug_Nm"] < 0.85
+        assert metrics["standstill_max_angle_error_deg"] < 2.0

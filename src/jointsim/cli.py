@@ -283,11 +283,11 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
     design = _subparser(commands, "design", "design lqg (or preview) for a drivetrain, joint "
                         "and timing",
                         "Choose lqg's LQ weights, estimator tool model and kink smoothing (and "
-                        "preview's horizon) by "
-                        "minimising the worst max torque error (R0 and R1) over noise seeds, "
-                        "the +-10 % model-error corners and three tool profiles, on the exact "
-                        "engine where the drivetrain is linear (studies/design.py); check the "
-                        "winner on MuJoCo and print the physical bound beside it.")
+                        "preview's horizon) by minimising the worst max torque error (R0 and R1, "
+                        "or R1 alone: --objective) over noise seeds, the +-10 % model-error "
+                        "corners and three tool profiles, on the exact engine where the "
+                        "drivetrain is linear (studies/design.py); check the winner on MuJoCo "
+                        "and print the physical bound beside it.")
     design.add_argument("drivetrain", help="drivetrain MJCF (.xml)")
     design.add_argument("--controller", default="lqg", choices=("lqg", "preview"),
                         help="the controller designed (default lqg)")
@@ -305,6 +305,9 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
                              "rpm), accelerating (snug after 250 -> 400 rpm)")
     design.add_argument("--corners", type=int, default=16,
                         help="how many of the worst model-error corners the search keeps")
+    design.add_argument("--objective", default="both", choices=("both", "r1"),
+                        help="what a case scores: both, its largest error before and after "
+                             "snug (R0 and R1); r1, after snug only (the study's requirement)")
     design.add_argument("--no-bound", action="store_true",
                         help="do not compute the physical bound (its linear programs take "
                              "5-30 s)")

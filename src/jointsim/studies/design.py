@@ -4,7 +4,8 @@ What `scripts/tune_controllers.py` did by hand for the default bench, automatica
 LQ weights, the estimator's tool and disturbance models, the kink smoothing and the tool-jump
 detector's threshold and precision, and preview's horizon (`SEARCHED`; `--controller preview`
 designs preview, lqg with the LQ tracker's look along the law) are chosen to minimise the worst
-max torque error, max(R0, R1) in Nm, over a set of cases:
+max torque error, max(R0, R1) in Nm (`--objective r1`: R1's alone, the study's requirement,
+where R0's stricter limit before snug would make the search give up R1), over a set of cases:
 - tool profiles (`PROFILES`): the scenario's, a faster one (1000/400 rpm) and one where snug
   follows an acceleration (250 -> 400 rpm) instead of the default's slow-down; a profile the
   motor cannot drive at all (`jointsim check`'s quasi-static verdict) is left out, with a note;
@@ -90,6 +91,9 @@ of its own, no tool-jump detector, no preview) is a choice of structure, kept as
 DESIGNED = ("lqg", "preview")
 """The controllers `jointsim design` designs."""
 
+OBJECTIVES = {"both": "max(R0, R1)", "r1": "R1"}
+"""What a case scores (Nm): its largest error before and after snug, or after snug only."""
+
 FAILED_SCORE_NM = 10.0
 """The least score of a case that diverged or failed (Nm)."""
 
@@ -117,6 +121,7 @@ class Problem:
     cases: list[DesignCase]
     searched: tuple[str, ...]
     controller: str = "lqg"
+    objective: str = "both"
 
     def params(self, start: LQGParams, logs: np.ndarray) -> LQGParams:
         """The start with the searched values set from their logarithms (kept in range)."""
@@ -163,12 +168,13 @@ def run_case(problem: Problem, params: LQGParams, case: DesignCase,
     return metrics
 
 
-def score(metrics: dict[str, Any], duration_s: float) -> float:
-    """max(R0, R1) error (Nm) of a run; a run that did not complete scores FAILED_SCORE_NM
-    plus as much again the earlier it stopped (so that the search can tell a run that
-    diverges at the end from one that diverges at once)."""
-    value = max(metrics["max_torque_error_after_snug_Nm"],
-                metrics["max_torque_error_before_snug_Nm"])
+def score(metrics: dict[str, Any], duration_s: float, objective: str = "both") -> float:
+    """The error (Nm) of a run the objective (OBJECTIVES) names; a run that did not complete
+    scores FAILED_SCORE_NM plus as much again the earlier it stopped (so that the search can
+    tell a run that diverges at the end from one that diverges at once)."""
+    value = metrics["max_torque_error_after_snug_Nm"]
+    if objective == "both":
+        value = max(value, metrics["max_torque_error_before_snug_Nm"])
     if metrics["status"] == "completed" and math.isfinite(value):
         return float(value)
     reached = metrics.get("sim_time_s", 0.0) / duration_s
@@ -191,8 +197,8 @@ def evaluate(problem: Problem, params: LQGParams, cases: Sequence[DesignCase] | 
         rows.append({"case": case.label, "status": metrics["status"],
                      "R0_Nm": metrics["max_torque_error_before_snug_Nm"],
                      "R1_Nm": metrics["max_torque_error_after_snug_Nm"],
-                     "score_Nm": score(metrics,
-                                       problem.benches[case.profile].profile.duration_s)})
+                     "score_Nm": score(metrics, problem.benches[case.profile].profile.duration_s,
+                                       problem.objective)})
     return rows
 
 
@@ -293,7 +299,8 @@ def _drivable(source: Path, user: Sequence, profile: str, report: Callable[[str]
 def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
                   start: LQGParams, searched: Sequence[str],
                   report: Callable[[str], None], profiles: Sequence[str] = tuple(PROFILES),
-                  controller: str = "lqg") -> tuple[Problem, list[dict[str, Any]]]:
+                  controller: str = "lqg", objective: str = "both"
+                  ) -> tuple[Problem, list[dict[str, Any]]]:
     """The problem, with the `corners` worst corners of the start kept (and their rows)."""
     probe = load_scenario(source, list(user))
     engine = _engine_for(probe.drivetrain)
@@ -304,7 +311,7 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
     seed = probe.run.seed
     cases = [DesignCase(profile, s) for profile in profiles for s in range(seeds)]
     everything = [DesignCase("scenario", seed, corner_label(c)) for c in CORNERS]
-    problem = Problem(scenarios, benches, cases, tuple(searched), controller)
+    problem = Problem(scenarios, benches, cases, tuple(searched), controller, objective)
     if corners == 0:
         return problem, []
     rows = evaluate(problem, start, everything)
@@ -315,12 +322,12 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
     return problem, rows
 
 
-def _table(rows: Sequence[dict[str, Any]], title: str) -> list[str]:
+def _table(rows: Sequence[dict[str, Any]], title: str, objective: str) -> list[str]:
     lines = [f"  {title}", f"    {'case':58s} {'R0 Nm':>8s} {'R1 Nm':>8s}  status"]
     for row in rows:
         lines.append(f"    {row['case']:58s} {row['R0_Nm']:8.4f} {row['R1_Nm']:8.4f}  "
                      f"{row['status']}")
-    lines.append(f"    worst max(R0, R1): {worst(rows):.4f} Nm")
+    lines.append(f"    worst {OBJECTIVES[objective]}: {worst(rows):.4f} Nm")
     return lines
 
 
@@ -366,11 +373,12 @@ def cmd_design(args: argparse.Namespace) -> int:
     name = args.controller
     start = probe.controller_params if probe.controller == name else CONTROLLERS[name][0]()
     say(f"jointsim design: {name} for {run_label(probe)} (drivetrain {probe.drivetrain.name}, "
-        f"delay {probe.run.delay_samples} sample)")
+        f"delay {probe.run.delay_samples} sample), minimising the worst "
+        f"{OBJECTIVES[args.objective]}")
     profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     searched = searched_names(start)
     problem, corner_rows = build_problem(source, user, args.seeds, args.corners, start,
-                                         searched, say, profiles, name)
+                                         searched, say, profiles, name, args.objective)
     engine = problem.scenarios["scenario"].run.engine
     kept = [key for key in SEARCHED if key not in searched and hasattr(start, key)]
     say(f"  {len(problem.cases)} cases per design on the {engine} engine; searching "
@@ -390,8 +398,9 @@ def cmd_design(args: argparse.Namespace) -> int:
     bounds, why = ([], "not computed (--no-bound)") if args.no_bound else \
         _bounds(problem.benches["scenario"]) if engine == "exact" else \
         ([], "needs a linear drivetrain (jointsim bound)")
-    for line in _table(start_rows, "starting weights:") + _table(best_rows, "designed weights:"):
-        say(line)
+    for rows, title in ((start_rows, "starting weights:"), (best_rows, "designed weights:")):
+        for line in _table(rows, title, args.objective):
+            say(line)
     say(f"  MuJoCo check (scenario's profile, seed {probe.run.seed}): R0 "
         f"{check['max_torque_error_before_snug_Nm']:.4f} Nm, R1 "
         f"{check['max_torque_error_after_snug_Nm']:.4f} Nm, {check['status']}")
@@ -406,7 +415,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     designed = replace(probe, controller=name, controller_params=best)
     (out / "scenario.toml").write_text(resolved_toml(designed))
     report = {"drivetrain": str(probe.drivetrain), "label": run_label(probe), "engine": engine,
-              "controller": name, "searched": list(searched),
+              "controller": name, "objective": OBJECTIVES[args.objective],
+              "searched": list(searched),
               "profiles": {k: list(PROFILES[k]) for k in problem.scenarios},
               "start": to_mapping(start), "designed": to_mapping(best),
               "corners_with_start": corner_rows, "start_rows": start_rows,
