@@ -378,6 +378,27 @@ def test_feedforward_filter_follows_the_tool_acceleration_faster_than_the_estima
     assert np.max(np.abs(c["feedforward_tool_accel_rad_s2"][plateau])) < 1.0
 
 
+def test_feedforward_filter_with_a_random_walk_tool_model_follows_a_ramp_without_bias():
+    """feedforward_accel_decay_per_s = 0: the feedforward's filter models the tool's
+    acceleration as a random walk, so on the snug slow-down's constant deceleration (the
+    profile's, known exactly) its estimate settles on the truth, where the decaying model of
+    the estimator (and by default of the filter) stays short of it. Unset, the filter takes
+    the estimator's decay."""
+    sets = ['controller.name="lqg"', "sensors.noise=false", 'run.engine="exact"', *SHORT]
+    result = run_scenario(load_scenario(None, [
+        *sets, "controller.lqg.feedforward_accel_decay_per_s=0.0"]))
+    c, slowdown = result.trace.control, result.bench.profile.segment("snug slowdown")
+    late = (c["time_s"] > slowdown.start_s + 3e-3) & (c["time_s"] < slowdown.end_s - 1e-3)
+    jump = slowdown.accel_rad_s2
+    assert np.all(np.abs(c["feedforward_tool_accel_rad_s2"][late] / jump - 1.0) < 0.02)
+    assert np.all(np.abs(c["estimated_tool_accel_rad_s2"][late] / jump - 1.0) > 0.2)
+    context = bench_for("lqg").controller.context
+    decay = LQGParams().tool_accel_decay_per_s
+    explicit = build_controller("lqg", LQGParams(feedforward_accel_decay_per_s=decay), context)
+    np.testing.assert_array_equal(explicit.kernel_params,
+                                  build_controller("lqg", LQGParams(), context).kernel_params)
+
+
 def test_feedforward_filter_of_the_estimators_jerk_density_is_the_estimator():
     sets = ['controller.name="lqg"', 'run.engine="exact"', *SHORT]
     traces = [run_scenario(load_scenario(None, [*sets, setting])).trace for setting in

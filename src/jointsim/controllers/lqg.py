@@ -133,6 +133,10 @@ class LQGParams:
                                             "density of a second, faster Kalman filter whose "
                                             "tool acceleration the feedforward uses (0: the "
                                             "estimator's own)")
+    feedforward_accel_decay_per_s: float | None = param(
+        None, unit="1/s", lo=0.0, hi=1e6, kind=float,
+        doc="the feedforward's tool filter: 1/tau of the tool acceleration's return to zero "
+            "(0: random walk; default: the estimator's tool_accel_decay_per_s)")
     disturbance_psd: float = param(1e4, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
                                    doc="estimator: spectral density of the torque disturbance rate")
     voltage_psd: float = param(1e2, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
@@ -499,10 +503,15 @@ class LQGController(KernelController):
         law = SmoothedLaw(context.law, p.kink_smoothing_rad)
         self.measurement_variances = assumed_variances(
             context, (p.current_noise_A, p.angle_noise_rad, p.torque_noise_Nm))
-        noise = (p.disturbance_psd, p.voltage_psd, *self.measurement_variances,
-                 p.tool_accel_decay_per_s)
+        noise = (p.disturbance_psd, p.voltage_psd, *self.measurement_variances)
         self.separate_feedforward = separate = p.feedforward_jerk_psd > 0.0
-        jerks = (p.tool_jerk_psd, p.feedforward_jerk_psd) if separate else (p.tool_jerk_psd,)
+        # (the tool's jerk density, its acceleration's decay) of the estimator and of the
+        # feedforward's filter where it has its own
+        tool_models = [(p.tool_jerk_psd, p.tool_accel_decay_per_s)]
+        if separate:
+            own_decay = p.feedforward_accel_decay_per_s
+            tool_models.append((p.feedforward_jerk_psd, p.tool_accel_decay_per_s
+                                if own_decay is None else own_decay))
         if self.full_model:
             full = chain.model(context.plant)
             twist = full.static_twist_per_Nm()
@@ -514,7 +523,7 @@ class LQGController(KernelController):
             stiffness, shape, offsets = plant.spring_Nm_per_rad, np.zeros(0), np.zeros(0)
             bench = partial(bench_model, plant)
             problem = lq_problem(plant, p, context.period_s)
-        models = [bench(jerk, *noise) for jerk in jerks]
+        models = [bench(jerk, *noise, decay) for jerk, decay in tool_models]
         self.estimator_states = n_x = models[0].A.shape[0]
         # Without a filter of its own the feedforward's form is the estimator's, never read.
         designs = [design_estimator(model, context.period_s) for model in models]

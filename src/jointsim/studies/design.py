@@ -76,6 +76,7 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "weight_voltage_step_V": (1.0, 1e4),
     "tool_jerk_psd": (1e6, 1e13),
     "tool_accel_decay_per_s": (1.0, 1e5),
+    "feedforward_accel_decay_per_s": (1.0, 1e5),
     "feedforward_jerk_psd": (1e8, 1e15),
     "voltage_psd": (1e-2, 1e6),
     "disturbance_psd": (1e-2, 1e8),
@@ -134,9 +135,9 @@ class Problem:
 
 
 def searched_names(start: LQGParams) -> tuple[str, ...]:
-    """The SEARCHED parameters the search varies from `start`: those it has that are not 0
-    there (it searches logarithms)."""
-    return tuple(name for name in SEARCHED if getattr(start, name, 0.0) > 0.0)
+    """The SEARCHED parameters the search varies from `start`: those it has that are set and
+    not 0 there (it searches logarithms)."""
+    return tuple(name for name in SEARCHED if (getattr(start, name, 0.0) or 0.0) > 0.0)
 
 
 def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Sequence[str]
