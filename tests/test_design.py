@@ -267,3 +267,23 @@ def test_shipped_designed_scenarios_run_every_seed_they_were_designed_for(name):
         assert metrics["status"] == "completed"
         assert metrics["max_torque_error_after_snug_Nm"] < 0.85
         assert metrics["standstill_max_angle_error_deg"] < 2.0
+
+
+def test_design_starts_from_a_scenarios_section(tmp_path, capsys):
+    """Given a scenario instead of an MJCF, design starts from its [controller.lqg] (here a
+    weight the defaults do not have) on its drivetrain; another file type is refused."""
+    import json
+
+    scenario = tmp_path / "start.toml"
+    scenario.write_text(f'name = "start"\n[model]\ndrivetrain = "{MODELS / "test_joint.xml"}"\n'
+                        f'[controller.lqg]\nweight_torque_Nm = 0.2\n')
+    out = tmp_path / "d"
+    sets = [arg for setting in SHORT for arg in ("--set", setting)]
+    assert cli.main(["design", str(scenario), "--evaluations", "1", "--seeds", "1",
+                     "--corners", "0", "--profiles", "scenario", "--no-bound",
+                     "--out", str(out), *sets]) == 0
+    report = json.loads((out / "design.json").read_text())
+    assert report["start"]["weight_torque_Nm"] == 0.2
+    assert report["drivetrain"].endswith("test_joint.xml")
+    assert cli.main(["design", str(tmp_path / "start.csv"), "--out", str(tmp_path / "e")]) == 2
+    assert "a drivetrain MJCF (.xml) or a scenario (.toml)" in capsys.readouterr().err

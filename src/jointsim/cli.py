@@ -288,7 +288,8 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
                         "corners and three tool profiles, on the exact engine where the "
                         "drivetrain is linear (studies/design.py); check the winner on MuJoCo "
                         "and print the physical bound beside it.")
-    design.add_argument("drivetrain", help="drivetrain MJCF (.xml)")
+    design.add_argument("drivetrain", help="drivetrain MJCF (.xml), or a scenario (.toml) whose "
+                        "[controller.<name>] section is the start")
     design.add_argument("--controller", default="lqg", choices=("lqg", "preview"),
                         help="the controller designed (default lqg)")
     design.add_argument("--joint", default=None, choices=JOINTS, help="joint law")

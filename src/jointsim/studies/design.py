@@ -345,8 +345,9 @@ def _bounds(bench: Bench) -> tuple[list[dict[str, Any]], str]:
 
 def cmd_design(args: argparse.Namespace) -> int:
     source = Path(args.drivetrain)
-    if not source.suffix == ".xml":
-        raise ScenarioError(f"{source}: jointsim design takes a drivetrain MJCF (.xml)")
+    if source.suffix.lower() not in (".xml", ".toml"):
+        raise ScenarioError(f"{source}: jointsim design takes a drivetrain MJCF (.xml) or a "
+                            f"scenario (.toml)")
     if not 1 <= args.evaluations <= 10000 or not 1 <= args.seeds <= 100 or \
             not 0 <= args.corners <= len(CORNERS):
         raise ScenarioError(f"--evaluations must be in [1, 10000], --seeds in [1, 100], "
