@@ -45,6 +45,10 @@ command computed now acts from the next sample on, so the law is applied to the 
 prediction x(k+1|k), built with the command already in the drive. The estimator is fed the
 clamped voltage; the integral stops whenever the voltage or the error the law sees is clamped,
 and the feedback's memory u_prev keeps what the clamped output really delivered (anti-windup).
+With `constrained_horizon_s` set, a sample whose LQ plan over that horizon would leave the
+supply takes the first voltage of the best plan within it instead (`controllers/constrained.py`:
+the same cost, the limit as a constraint), so a rotor near its back-emf limit does not brake
+longer than it can undo.
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ from jointsim.controllers.base import (
     scheduled_torque,
 )
 from jointsim.controllers.chain import ChainModel, bench_layout
+from jointsim.controllers.constrained import constrained_block, planned_voltage
 from jointsim.controllers.design import (
     SMOOTH_SIZE,
     JointSidePlant,
@@ -169,6 +174,12 @@ class LQGParams:
                                        doc="the tool-jump detector: the share of a jump's "
                                            "first estimate applied when it is found (the "
                                            "rest comes as it is refined on the next samples)")
+    constrained_horizon_s: float = param(0.0, unit="s", lo=0.0, hi=0.01,
+                                         doc="plan the LQ law's voltages this far ahead with "
+                                             "the supply's limit as a constraint, wherever "
+                                             "the plain law's plan would leave it "
+                                             "(controllers/constrained.py; 0: clamp the "
+                                             "plain law's voltage)")
     jump_filter_jerk_psd: float = param(1e6, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True,
                                         hi=1e20, doc="the tool-jump detector's filter: the "
                                                      "tool's jerk density")
@@ -334,7 +345,8 @@ def preview_gains(problem: LQProblem, weight_torque_Nm: float, steps: int) -> np
 # LQ gain (5 + 2 n_o), Kalman filter form (n_x states, 3 outputs), the feedforward's filter
 # form (the same size), smoothed law form, schedule form, the other joints' static shape (n_o),
 # their rest offsets (n_o), the jump detector's block (`jumps.jump_block`; [0]: none), the
-# preview block (`previewed`; [0]: none)];
+# preview block (`previewed`; [0]: none), the voltage-limited law's block
+# (`constrained.constrained_block`; [0]: none)];
 # state: [estimate (n_x), torque integral, feedback voltage, command in the drive, started,
 # the feedforward filter's estimate (n_x), the jump detector's memory].
 _STATES, _OTHERS, _SEPARATE, _GAIN = 11, 12, 13, 14
@@ -411,6 +423,8 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     integral, held, started = n_x, n_x + 2, n_x + 3
     preview_at = end + jump_block_size(params[end], n_x)
     jumps, jump_params = params[end] > 0.0, params[end:preview_at]
+    constrained_at = preview_at + (int(params[preview_at]) + 10 if params[preview_at] > 0.0
+                                   else 1)
     detector = state[2 * n_x + 4:]  # the jump detector's memory
     time_s, current, angle, torque = measurement[0], measurement[1], measurement[2], measurement[4]
     x = state[:n_x]
@@ -457,12 +471,23 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     errors = np.array([ahead[0] - i_ff, ahead[2] - speed_r, clamp(twist_error, twist_limit),
                        state[integral]])
     feedback = (1.0 - gain[4]) * state[integral + 1] - gain[:4] @ errors
+    law_state = np.empty(gain.size)  # the LQ state in the gain's order
+    law_state[:4], law_state[4] = errors, state[integral + 1]
     for j in range(n_o):
         angle_off = (ahead[7 + j] - ahead[3]) - shape[j] * (ahead[1] - ahead[3])
         speed_off = (ahead[7 + n_o + j] - ahead[4]) - shape[j] * (ahead[2] - ahead[4])
         feedback -= gain[5 + j] * angle_off + gain[5 + n_o + j] * speed_off
+        law_state[5 + j], law_state[5 + n_o + j] = angle_off, speed_off
+    preview = 0.0
     if params[preview_at] > 0.0:
-        feedback += previewed(params[preview_at:], smooth, ahead[3], ahead[4], ahead[5])
+        preview = previewed(params[preview_at:], smooth, ahead[3], ahead[4], ahead[5])
+        feedback += preview
+    if params[constrained_at] > 0.0:
+        base = v_ff + preview
+        planned = planned_voltage(params[constrained_at:], law_state, -limit - base,
+                                  limit - base)
+        if not np.isnan(planned):
+            feedback = preview + planned
     unclamped = v_ff + feedback
     command = clamp(unclamped, limit)
     # What the feedback really delivered (anti-windup of its own memory).
@@ -535,7 +560,7 @@ class LQGController(KernelController):
              plant.torque_constant_Nm_per_A, plant.resistance_ohm, plant.inductance_H,
              plant.voltage_limit_V, p.error_limit_Nm, n_x, len(shape), float(separate)],
             problem.gain(), forms[0], forms[-1], law.form, schedule, shape, offsets,
-            detector, self.preview_block(problem)])
+            detector, self.preview_block(problem), self.constrained_block(problem)])
         memory = jump_memory_size(n_x, int(detector[0]))
         self.set_kernel(ControllerKernel(lqg_update, kernel_params,
                                          np.zeros(2 * n_x + 4 + memory)))
@@ -560,6 +585,15 @@ class LQGController(KernelController):
         return jump_block(design, designs[0], designs[-1], design.Ad, TOOL_ACCEL, window,
                           p.jump_sigma, p.jump_min_rad_s2, p.jump_precision_rad_s2,
                           p.jump_first_fraction)
+
+    def constrained_block(self, problem: LQProblem) -> np.ndarray:
+        """The voltage-limited law's block (`constrained.constrained_block`; [0] without)."""
+        steps = round(self.params.constrained_horizon_s / self.context.period_s)
+        if steps == 0:
+            return np.zeros(1)
+        _, riccati = problem.solve()
+        return constrained_block(problem.A, problem.B, problem.Q, problem.R, riccati,
+                                 problem.order[4], problem.order, steps)
 
     def preview_block(self, problem: LQProblem) -> np.ndarray:
         """The kernel's preview parameters (`previewed`): none for lqg."""
