@@ -185,6 +185,9 @@ def test_cli_bound_writes_json_and_refuses_bad_input(tmp_path, capsys) -> None:
     assert main(["bound", "--lead-ms", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--lead-ms" in err[0]
+    assert main(["bound", "--detection-sigma", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--detection-sigma -1: must be in (0, 100]" in err[0]
 
 
 def test_alternative_given_as_forcing_is_the_same_problem() -> None:
@@ -325,6 +328,23 @@ def test_unknown_tool_figure_is_above_anticipation_and_grows_with_the_noise(benc
     t = trace.fine["time_s"]
     inside = (t >= figure.window_start_s - 1e-12) & (t < figure.window_end_s - 1e-12)
     assert float(np.abs(trace.torque_error_Nm[inside]).max()) > figure.solution.max_error
+
+
+def test_a_surer_detection_tells_each_jump_later_and_raises_the_figure() -> None:
+    """At 5 instead of 3 standard deviations the sensors tell every jump later, and the
+    alternatives share the voltages longer, so the figure is higher; the report says which
+    distance it used."""
+    from jointsim.studies import bound as B
+
+    noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    end = noisy.profile.segment("first stage").end_s - 1e-4
+    figures = [B.bench_bound(noisy, "unknown_tool", end_s=end, detection_sigma=sigma)
+               for sigma in (3.0, 5.0)]
+    for sure, unsure in zip(figures[1].jumps, figures[0].jumps, strict=True):
+        assert sure.told_apart_s > unsure.told_apart_s
+    assert figures[1].solution.max_error > figures[0].solution.max_error
+    assert [f.as_json()["detection_sigma"] for f in figures] == [3.0, 5.0]
+    assert "at 5 standard deviations" in figures[1].bounds
 
 
 def test_moving_the_jump_both_ways_takes_away_the_known_instant(monkeypatch) -> None:

@@ -211,7 +211,8 @@ def _add_bound(commands: argparse._SubParsersAction) -> None:
                        "motor and drivetrain at its voltage limit, as linear programs over the "
                        "held voltages (studies/bound.py): knowing the tool's motion; not knowing "
                        "whether the snug kink comes; and learning of each jump of the tool's "
-                       "acceleration only through the noisy sensors (told apart at 3 sigma). "
+                       "acceleration only through the noisy sensors (told apart at 3 sigma, "
+                       "--detection-sigma). "
                        "Needs a linear drivetrain.")
     bound.add_argument("scenario", nargs="?", default=None,
                        help="scenario TOML or drivetrain MJCF (default: two_stage_hard)")
@@ -219,6 +220,10 @@ def _add_bound(commands: argparse._SubParsersAction) -> None:
     _add_set(bound)
     bound.add_argument("--lead-ms", type=float, default=20.0,
                        help="the window starts this long before snug, ms")
+    bound.add_argument("--detection-sigma", type=float, default=3.0,
+                       help="the unknown-tool figure tells a jump from its absence at this "
+                            "distance, standard deviations of the sensor noise (a controller "
+                            "that must be sure of each jump needs 4-6)")
     bound.add_argument("--out", type=Path, default=None, help="write the bound as JSON here")
     bound.set_defaults(handler=_command("studies.bound", "cmd_bound"))
 

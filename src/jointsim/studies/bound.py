@@ -74,10 +74,11 @@ FIGURES = {
     "unknown_tool": "every step of the window, for a controller that learns of each jump of the "
                     "tool's acceleration only from its sensors: the same voltages for the real "
                     "motion and for the same motion with the jump moved earlier or later, each "
-                    f"until they are told apart at {DETECTION_SIGMA:g} standard deviations of "
-                    "the sensor noise",
+                    "until they are told apart at {sigma:g} standard deviations of the sensor "
+                    "noise",
 }
-"""What each figure bounds: the max error over these steps."""
+"""What each figure bounds: the max error over these steps ({sigma}: the detection's
+distance, `BenchBound.bounds`)."""
 METHODS = ("highs-ipm", "highs", "highs-ds")
 """scipy's HiGHS: its interior point (with crossover, so the optimum is a vertex: 5-10 times
 faster than the dual simplex on the unknown-tool figure's LPs with many alternatives); where it
@@ -299,6 +300,12 @@ class BenchBound:
     voltage_limit_V: float
     jumps: tuple[ToolJump, ...] = ()
     worst_jump: str = ""
+    detection_sigma: float = DETECTION_SIGMA
+
+    @property
+    def bounds(self) -> str:
+        """What the figure bounds (FIGURES)."""
+        return FIGURES[self.figure].format(sigma=self.detection_sigma)
 
     @property
     def anticipation(self) -> bool:
@@ -321,7 +328,7 @@ class BenchBound:
                 f"{s.max_error:.3f} Nm over {self.window_start_s:.4f}-{self.window_end_s:.4f} s"
                 f"   (its error before snug "
                 f"{'-' if before is None else f'{before:.3f}'} Nm; bounds "
-                f"{FIGURES[self.figure]}; "
+                f"{self.bounds}; "
                 f"LP {s.n_variables} variables, {s.solve_s:.1f} s)" + self._jumps_told())
 
     def _jumps_told(self) -> str:
@@ -334,7 +341,7 @@ class BenchBound:
 
     def as_json(self) -> dict:
         s = self.solution
-        return {"figure": self.figure, "bounds": FIGURES[self.figure],
+        return {"figure": self.figure, "bounds": self.bounds,
                 "window_start_s": self.window_start_s, "window_end_s": self.window_end_s,
                 "bound_Nm": s.max_error,
                 "anticipation": self.anticipation,
@@ -343,7 +350,7 @@ class BenchBound:
                     float(np.mean(np.abs(s.voltages_V) >= 0.999 * self.voltage_limit_V)),
                 "lp_variables": s.n_variables, "lp_constraints": s.n_constraints,
                 "lp_solve_s": s.solve_s,
-                **({"detection_sigma": DETECTION_SIGMA, "worst_jump": self.worst_jump,
+                **({"detection_sigma": self.detection_sigma, "worst_jump": self.worst_jump,
                     "jumps": [{"segment": j.segment, "time_s": j.time_s,
                                "change_rad_s2": j.change_rad_s2,
                                "told_apart_after_s": j.told_apart_s - j.time_s}
@@ -490,21 +497,27 @@ def figure_end_s(bench: Bench) -> float:
     return bench.profile.segment(REPORTED_UNTIL).end_s
 
 
-def bench_figures(bench: Bench, lead_s: float = LEAD_S) -> list[BenchBound]:
-    """Every figure of FIGURES, each over its window (`figure_end_s`)."""
-    return [bench_bound(bench, figure, lead_s, figure_end_s(bench)) for figure in FIGURES]
+def bench_figures(bench: Bench, lead_s: float = LEAD_S,
+                  detection_sigma: float = DETECTION_SIGMA) -> list[BenchBound]:
+    """Every figure of FIGURES, each over its window (`figure_end_s`); detection_sigma: the
+    unknown-tool figure's (DETECTION_SIGMA)."""
+    return [bench_bound(bench, figure, lead_s, figure_end_s(bench),
+                        detection_sigma=detection_sigma) for figure in FIGURES]
 
 
 def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
-                end_s: float | None = None, voltage_limit_V: float | None = None) -> BenchBound:
+                end_s: float | None = None, voltage_limit_V: float | None = None,
+                detection_sigma: float = DETECTION_SIGMA) -> BenchBound:
     """The physical bound of `bench` (its drivetrain must be linear) over the window from
     `lead_s` before snug to end_s (default: the end of the final stop); `figure` (FIGURES) says
-    which steps' error is bounded; voltage_limit_V: the drivetrain's unless given."""
+    which steps' error is bounded; voltage_limit_V: the drivetrain's unless given;
+    detection_sigma: the unknown-tool figure's distance (standard deviations)."""
     profile = bench.profile
     end_s = profile.segment("final stop").end_s if end_s is None else end_s
     if figure == "unknown_tool":
         longer = min(end_s + LATER_BY_S + TAIL_S, profile.duration_s)
-        return unknown_tool_bound(_window(bench, lead_s, longer, voltage_limit_V), end_s)
+        return unknown_tool_bound(_window(bench, lead_s, longer, voltage_limit_V), end_s,
+                                  detection_sigma)
     window = _window(bench, lead_s, end_s, voltage_limit_V)
     forcing, offset, angle = window.reference(profile)
     if figure == "window":
@@ -643,7 +656,7 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
             worst = replace(bound, worst_jump=f"{jump.segment} begins at {jump.time_s:.4f} s")
     if worst is None:
         raise ScenarioError("bound: the tool's acceleration does not jump in the window")
-    return replace(worst, jumps=tuple(jumps))
+    return replace(worst, jumps=tuple(jumps), detection_sigma=sigmas)
 
 
 def jump_shifts(profile: SpeedProfile, index: int, period_s: float) -> list[float]:
@@ -660,12 +673,15 @@ def cmd_bound(args: argparse.Namespace) -> int:
 
     if not 0.0 < args.lead_ms <= 1000.0:
         raise ScenarioError(f"--lead-ms {args.lead_ms:g}: must be in (0, 1000] ms")
+    if not 0.0 < args.detection_sigma <= 100.0:
+        raise ScenarioError(f"--detection-sigma {args.detection_sigma:g}: must be in (0, 100] "
+                            f"standard deviations")
     scenario = load_scenario(args.scenario, shortcut_overrides(joint=args.joint) + args.overrides)
     if scenario.tool.kind != "profile":
         raise ScenarioError(f"{scenario.source} [tool]: the bound needs the tool's motion in "
                             f"advance: kind = \"profile\" (a program decides it during the run)")
     bench = build_bench(scenario)
-    bounds = bench_figures(bench, args.lead_ms * 1e-3)
+    bounds = bench_figures(bench, args.lead_ms * 1e-3, args.detection_sigma)
     window = bounds[0]
     print(f"jointsim bound: {run_label(scenario)}  (drivetrain {scenario.drivetrain.name}, "
           f"{window.control_rate_Hz / 1e3:g} kHz ZOH, |v| <= {window.voltage_limit_V:g} V; no "
