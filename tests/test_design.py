@@ -177,7 +177,7 @@ def test_the_r1_objective_scores_after_snug_only():
 
 
 @pytest.mark.parametrize("option", [["--evaluations", "0"], ["--corners", "17"],
-                                    ["--seeds", "0"]])
+                                    ["--seeds", "0"], ["--check-seeds", "-1"]])
 def test_design_refuses_bad_options(option, tmp_path, capsys):
     path = MODELS / "test_joint.xml"
     assert cli.main(["design", str(path), "--out", str(tmp_path / "d"), *option]) == 2
@@ -235,7 +235,7 @@ def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_pat
     assert cli.main(["design", str(MODELS / "test_joint.xml"), "--controller", "preview",
                      "--rate", "10000", "--evaluations", "2", "--seeds", "1", "--corners", "0",
                      "--profiles", "scenario", "--no-bound", "--objective", "r1",
-                     "--out", str(out), *sets]) == 0
+                     "--check-seeds", "0", "--out", str(out), *sets]) == 0
     report = json.loads((out / "design.json").read_text())
     assert report["controller"] == "preview" and "horizon_s" in report["searched"]
     assert report["objective"] == "R1"
@@ -269,6 +269,21 @@ def test_shipped_designed_scenarios_run_every_seed_they_were_designed_for(name):
         assert metrics["standstill_max_angle_error_deg"] < 2.0
 
 
+def test_check_rates_a_scenario_on_its_drivetrain_and_tool(tmp_path):
+    """`assess` (jointsim check, and design's test whether a profile is drivable) given a
+    scenario rates its drivetrain against its own tool, the overrides on top."""
+    from jointsim.studies.check import assess
+
+    scenario = tmp_path / "s.toml"
+    drive = MODELS / "drivetrains" / "direct_drive" / "direct_drive.xml"
+    scenario.write_text(f'name = "s"\n[model]\ndrivetrain = "{drive}"\n'
+                        f'[tool]\nrundown_speed_rpm = 900.0\n')
+    report = assess(scenario, ["tool.first_speed_rpm=300.0"], bound=False)
+    assert report.plant.torque_constant_Nm_per_A == pytest.approx(3.0)
+    assert (report.scenario.tool.rundown_speed_rpm, report.scenario.tool.first_speed_rpm) == \
+        (900.0, 300.0)
+
+
 def test_design_starts_from_a_scenarios_section(tmp_path, capsys):
     """Given a scenario instead of an MJCF, design starts from its [controller.lqg] (here a
     weight the defaults do not have) on its drivetrain; another file type is refused."""
@@ -280,10 +295,20 @@ def test_design_starts_from_a_scenarios_section(tmp_path, capsys):
     out = tmp_path / "d"
     sets = [arg for setting in SHORT for arg in ("--set", setting)]
     assert cli.main(["design", str(scenario), "--evaluations", "1", "--seeds", "1",
-                     "--corners", "0", "--profiles", "scenario", "--no-bound",
-                     "--out", str(out), *sets]) == 0
+                     "--corners", "0", "--profiles", "scenario,fast", "--no-bound",
+                     "--check-seeds", "3", "--out", str(out), *sets]) == 0
     report = json.loads((out / "design.json").read_text())
     assert report["start"]["weight_torque_Nm"] == 0.2
+    # The held-out check: the written scenario on seeds the search never saw.
+    held = report["held_out"]
+    assert held["seeds"] == 3 and held["starting"] == held["designed"]
+    runs = [run_bench(s, build_bench(s)).metrics for s in
+            (load_scenario(out / "scenario.toml", [f"run.seed={held['first_seed'] + k}",
+                                                   'run.engine="exact"']) for k in range(3))]
+    check = held["designed"]["scenario"]
+    assert check["runs"] == 3 and check["R1_pass"] == sum(m["R1_pass"] for m in runs)
+    assert check["worst_R1_Nm"] == max(m["max_torque_error_after_snug_Nm"] for m in runs)
+    assert "held-out check, noise seeds 1000-1002" in capsys.readouterr().out
     assert report["drivetrain"].endswith("test_joint.xml")
     assert cli.main(["design", str(tmp_path / "start.csv"), "--out", str(tmp_path / "e")]) == 2
     assert "a drivetrain MJCF (.xml) or a scenario (.toml)" in capsys.readouterr().err

@@ -314,6 +314,9 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
     design.add_argument("--objective", default="both", choices=("both", "r1"),
                         help="what a case scores: both, its largest error before and after "
                              "snug (R0 and R1); r1, after snug only (the study's requirement)")
+    design.add_argument("--check-seeds", type=int, default=10,
+                        help="check the start and the winner on this many noise seeds the "
+                             "search never saw, per profile (0: no check)")
     design.add_argument("--no-bound", action="store_true",
                         help="do not compute the physical bound (its linear programs take "
                              "5-30 s)")

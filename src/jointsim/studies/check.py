@@ -194,11 +194,16 @@ def _bounds(scenario: Scenario) -> tuple[tuple[dict, ...], str]:
 
 def assess(path: str | Path, overrides: Sequence[str] = (), bound: bool = True) -> CheckReport:
     """Load and validate the drivetrain, linearise it and rate it against the default
-    tightening (the default scenario's joint and tool, with --set overrides); with `bound`,
-    on a linear drivetrain, the physical bound too."""
-    train = load_drivetrain(path)
+    tightening (the default scenario's joint and tool, with --set overrides), or against a
+    scenario's when `path` is one (.toml: its drivetrain); with `bound`, on a linear
+    drivetrain, the physical bound too."""
+    if Path(path).suffix.lower() == ".toml":
+        scenario = load_scenario(Path(path), overrides)
+        train = load_drivetrain(scenario.drivetrain)
+    else:
+        train = load_drivetrain(path)
+        scenario = load_scenario(Path(path), overrides)
     plant = read_parameters(train)
-    scenario = load_scenario(Path(path), overrides)
     path_stiffness = 1.0 / rotor_compliance_rad_per_Nm(train)
     demands = _demands(scenario, plant, path_stiffness)
     verdict = linearity(train)

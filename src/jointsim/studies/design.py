@@ -198,6 +198,8 @@ def evaluate(problem: Problem, params: LQGParams, cases: Sequence[DesignCase] | 
         rows.append({"case": case.label, "status": metrics["status"],
                      "R0_Nm": metrics["max_torque_error_before_snug_Nm"],
                      "R1_Nm": metrics["max_torque_error_after_snug_Nm"],
+                     "R0_pass": metrics.get("R0_pass", False),
+                     "R1_pass": metrics.get("R1_pass", False),
                      "score_Nm": score(metrics, problem.benches[case.profile].profile.duration_s,
                                        problem.objective)})
     return rows
@@ -255,6 +257,8 @@ def design(problem: Problem, start: LQGParams, evaluations: int,
     return search.best(), search.history
 
 
+HELD_OUT_SEED = 1000
+"""The first noise seed of the held-out check (`held_out`), far from the searched 0..n-1."""
 FINALISTS = 5
 """How many of the search's best designs are run on every case (all corners) at the end."""
 
@@ -274,6 +278,36 @@ def finalists(problem: Problem, start: LQGParams, start_rows: list[dict[str, Any
         if worst(rows) < worst(best_rows):
             best, best_rows = params, rows
     return best, best_rows
+
+
+def held_out(problem: Problem, params: LQGParams, count: int) -> dict[str, dict[str, Any]]:
+    """Per profile, `params` on `count` noise seeds the search never saw (HELD_OUT_SEED on):
+    how many runs meet R0 and R1 and the worst errors (Nm), so that a design fitted to the
+    noise of its few seeds shows it."""
+    cases = [DesignCase(profile, HELD_OUT_SEED + k) for profile in problem.scenarios
+             for k in range(count)]
+    rows = evaluate(problem, params, cases)
+    summary = {}
+    for profile in problem.scenarios:
+        mine = [row for row, case in zip(rows, cases, strict=True) if case.profile == profile]
+        summary[profile] = {"runs": len(mine),
+                            "R0_pass": sum(row["R0_pass"] for row in mine),
+                            "R1_pass": sum(row["R1_pass"] for row in mine),
+                            "worst_R0_Nm": max(row["R0_Nm"] for row in mine),
+                            "worst_R1_Nm": max(row["R1_Nm"] for row in mine)}
+    return summary
+
+
+def _held_out_lines(checks: dict[str, dict[str, dict[str, Any]]], count: int) -> list[str]:
+    """The held-out check's report: a line per weights and profile."""
+    lines = [f"  held-out check, noise seeds {HELD_OUT_SEED}-{HELD_OUT_SEED + count - 1} (not "
+             f"searched): runs meeting R0 / R1, worst R0 / R1 Nm"]
+    for title, summary in checks.items():
+        for profile, s in summary.items():
+            lines.append(f"    {title:9s} {profile:13s} R0 {s['R0_pass']:3d}/{s['runs']:<3d} "
+                         f"R1 {s['R1_pass']:3d}/{s['runs']:<3d} worst {s['worst_R0_Nm']:.4f} / "
+                         f"{s['worst_R1_Nm']:.4f}")
+    return lines
 
 
 def _engine_for(path: Path) -> str:
@@ -349,9 +383,9 @@ def cmd_design(args: argparse.Namespace) -> int:
         raise ScenarioError(f"{source}: jointsim design takes a drivetrain MJCF (.xml) or a "
                             f"scenario (.toml)")
     if not 1 <= args.evaluations <= 10000 or not 1 <= args.seeds <= 100 or \
-            not 0 <= args.corners <= len(CORNERS):
+            not 0 <= args.corners <= len(CORNERS) or not 0 <= args.check_seeds <= 1000:
         raise ScenarioError(f"--evaluations must be in [1, 10000], --seeds in [1, 100], "
-                            f"--corners in [0, {len(CORNERS)}]")
+                            f"--corners in [0, {len(CORNERS)}], --check-seeds in [0, 1000]")
     unknown = set(args.profiles.split(",")) - set(PROFILES)
     if unknown:
         raise ScenarioError(f"--profiles {args.profiles}: {', '.join(sorted(unknown))} unknown; "
@@ -403,6 +437,12 @@ def cmd_design(args: argparse.Namespace) -> int:
     for rows, title in ((start_rows, "starting weights:"), (best_rows, "designed weights:")):
         for line in _table(rows, title, args.objective):
             say(line)
+    checks = {title: held_out(problem, params, args.check_seeds)
+              for title, params in (("starting", start), ("designed", best))
+              } if args.check_seeds else {}
+    if checks:
+        for line in _held_out_lines(checks, args.check_seeds):
+            say(line)
     say(f"  MuJoCo check (scenario's profile, seed {probe.run.seed}): R0 "
         f"{check['max_torque_error_before_snug_Nm']:.4f} Nm, R1 "
         f"{check['max_torque_error_after_snug_Nm']:.4f} Nm, {check['status']}")
@@ -423,6 +463,8 @@ def cmd_design(args: argparse.Namespace) -> int:
               "start": to_mapping(start), "designed": to_mapping(best),
               "corners_with_start": corner_rows, "start_rows": start_rows,
               "designed_rows": best_rows, "worst_start_Nm": worst(start_rows),
+              "held_out": {"first_seed": HELD_OUT_SEED, "seeds": args.check_seeds,
+                           **checks},
               "worst_designed_Nm": worst(best_rows), "history": history,
               "mujoco_check": {k: check[k] for k in ("status", "max_torque_error_before_snug_Nm",
                                                      "max_torque_error_after_snug_Nm")},
