@@ -312,3 +312,20 @@ def test_design_starts_from_a_scenarios_section(tmp_path, capsys):
     assert report["drivetrain"].endswith("test_joint.xml")
     assert cli.main(["design", str(tmp_path / "start.csv"), "--out", str(tmp_path / "e")]) == 2
     assert "a drivetrain MJCF (.xml) or a scenario (.toml)" in capsys.readouterr().err
+
+
+def test_the_shipped_10khz_scenario_meets_r0_more_often_than_the_20khz_detector_settings():
+    """two_stage_hard_10k sets lqg's tool-jump detector for 10 kHz with the delay (4 sigma,
+    the whole first estimate): on 20 noise seeds no design saw it meets R0 in more runs than
+    the same scenario with the defaults (5 sigma, half), and R1 in no fewer."""
+    path = MODELS / "scenarios" / "two_stage_hard_10k.toml"
+    defaults = ["controller.lqg.jump_sigma=5.0", "controller.lqg.jump_first_fraction=0.5"]
+    passes = []
+    for sets in ([], defaults):
+        runs = [run_bench(s, build_bench(s)).metrics for s in
+                (load_scenario(path, [f"run.seed={3000 + k}", 'run.engine="exact"', *sets])
+                 for k in range(20))]
+        assert all(m["status"] == "completed" for m in runs)
+        passes.append((sum(m["R0_pass"] for m in runs), sum(m["R1_pass"] for m in runs)))
+    (r0_set, r1_set), (r0_default, r1_default) = passes
+    assert r0_set > r0_default and r1_set >= r1_default
