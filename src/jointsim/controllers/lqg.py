@@ -56,7 +56,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from functools import partial
+from functools import cached_property, partial
 
 import numpy as np
 
@@ -220,7 +220,12 @@ class LQProblem:
 
     def solve(self) -> tuple[np.ndarray, np.ndarray]:
         """(K, P): the gain and the Riccati solution, by python-control's `dlqr`, or by
-        scipy's solver where slycot doubts its own (badly scaled full-chain models)."""
+        scipy's solver where slycot doubts its own (badly scaled full-chain models); solved
+        once per problem (the gain, the preview gains and the voltage-limited plan share it)."""
+        return self._solution
+
+    @cached_property
+    def _solution(self) -> tuple[np.ndarray, np.ndarray]:
         import control  # only when designing: importing python-control costs about 1 s
 
         try:

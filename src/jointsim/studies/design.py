@@ -437,9 +437,12 @@ def cmd_design(args: argparse.Namespace) -> int:
     for rows, title in ((start_rows, "starting weights:"), (best_rows, "designed weights:")):
         for line in _table(rows, title, args.objective):
             say(line)
-    checks = {title: held_out(problem, params, args.check_seeds)
-              for title, params in (("starting", start), ("designed", best))
-              } if args.check_seeds else {}
+    checks = {}
+    if args.check_seeds:
+        checks["starting"] = held_out(problem, start, args.check_seeds)
+        # A winner that is the start has the start's figures: not run again.
+        checks["designed"] = checks["starting"] if best == start else \
+            held_out(problem, best, args.check_seeds)
     if checks:
         for line in _held_out_lines(checks, args.check_seeds):
             say(line)
