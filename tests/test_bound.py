@@ -112,41 +112,92 @@ def _short(bench, **kwargs):
     return bench_bound(bench, end_s=snug + 3e-3, **kwargs)
 
 
+def _errors_under(b, profile, x, start_s: float, voltages: np.ndarray, substeps: int
+                  ) -> np.ndarray:
+    """T_m - T_ideal at every physics step of the held voltages (one a period, from start_s)
+    on the continuous affine bench with the tool on `profile`, from the state x (solve_ivp,
+    period by period)."""
+    model = linear_model(b.drivetrain)
+    period = substeps * b.run.timestep_s
+    coef = tendon_coefficients(b.drivetrain.model, b.drivetrain.spring_tendon)
+    k_s = b.drivetrain.parameters().spring_stiffness_Nm_per_rad
+
+    def rhs(t, x, v):
+        angle, speed, _ = profile.sample(t)
+        return model.A @ x + model.B * v + model.E @ [angle, speed] + model.f0
+
+    errors = []
+    for j, v in enumerate(voltages):
+        start = start_s + j * period
+        times = start + np.arange(substeps) * b.run.timestep_s
+        sol = solve_ivp(rhs, (start, start + period), x, args=(v,), t_eval=times, rtol=1e-10,
+                        atol=1e-12, method="DOP853")
+        angle, _, accel = profile.sample(times)
+        torque = k_s * (coef[model.bench_dofs] @ sol.y[:len(model.bench_dofs)] +
+                        coef[b.drivetrain.tool_dof] * angle)
+        errors.append(torque - ideal_torque(b.law, b.screw_inertia_kgm2, angle, accel))
+        x = solve_ivp(rhs, (start, start + period), x, args=(v,), rtol=1e-10, atol=1e-12,
+                      method="DOP853").y[:, -1]
+    return np.concatenate(errors)
+
+
 def test_bench_trajectory_matches_an_integration_of_the_continuous_model(bench) -> None:
     """The LP's error trace is what the held voltages do to the continuous affine bench
     (solve_ivp, period by period), starting in exact tracking (zero error, steady)."""
     _, b = bench
     result = _short(b)
     model = linear_model(b.drivetrain)
-    period = 1.0 / result.control_rate_Hz
-    coef = tendon_coefficients(b.drivetrain.model, b.drivetrain.spring_tendon)
-    k_s = b.drivetrain.parameters().spring_stiffness_Nm_per_rad
-
-    def rhs(t, x, v):
-        angle, speed, _ = b.profile.sample(t)
-        return model.A @ x + model.B * v + model.E @ [angle, speed] + model.f0
-
     x = result.solution.states[0]
     n = len(model.bench_dofs)
     _, tool_speed, _ = b.profile.sample(result.window_start_s)
     # exact tracking: turning with the tool, no acceleration (the voltage is the LP's)
     np.testing.assert_allclose(x[n:2 * n], tool_speed, rtol=1e-12)
-    assert np.allclose(rhs(result.window_start_s, x, 0.0)[n:2 * n], 0.0, atol=1e-6)
-    errors = []
-    for j, v in enumerate(result.solution.voltages_V):
-        start = result.window_start_s + j * period
-        times = start + np.arange(result.substeps) * b.run.timestep_s
-        sol = solve_ivp(rhs, (start, start + period), x, args=(v,), t_eval=times, rtol=1e-10,
-                        atol=1e-12, method="DOP853")
-        angle, _, accel = b.profile.sample(times)
-        torque = k_s * (coef[model.bench_dofs] @ sol.y[:len(model.bench_dofs)] +
-                        coef[b.drivetrain.tool_dof] * angle)
-        errors.append(torque - ideal_torque(b.law, b.screw_inertia_kgm2, angle, accel))
-        x = solve_ivp(rhs, (start, start + period), x, args=(v,), rtol=1e-10, atol=1e-12,
-                      method="DOP853").y[:, -1]
-    np.testing.assert_allclose(np.concatenate(errors), result.solution.error, atol=1e-4)
+    angle, speed, _ = b.profile.sample(result.window_start_s)
+    rate = model.A @ x + model.E @ [angle, speed] + model.f0
+    assert np.allclose(rate[n:2 * n], 0.0, atol=1e-6)
+    errors = _errors_under(b, b.profile, x, result.window_start_s, result.solution.voltages_V,
+                           result.substeps)
+    np.testing.assert_allclose(errors, result.solution.error, atol=1e-4)
     assert abs(result.solution.error[0]) < 1e-9
 
+
+def test_unknown_tool_voltages_keep_every_motion_within_the_figure(bench) -> None:
+    """The unknown-tool LP is a strategy a controller could follow: the real motion and each
+    alternative (the jump moved) get the same voltages until the sensors tell them apart and
+    their own after, and on the continuous bench (solve_ivp) every motion's error stays within
+    the figure at every physics step of the jump's window, after they are told apart too. A
+    figure that counted an alternative's error only while the voltages were shared let the LP
+    brake early for a jump that may come and never pay for it in the motion where it comes
+    later (the slow-down's start at 10 kHz: 0.213 Nm then, the later motion's error driven to
+    420 Nm once told apart; 0.288 Nm counted)."""
+    from jointsim.studies import bound as B
+
+    _, quiet = bench
+    b = replace(quiet, sensors=build_bench(load_scenario(None, [
+        "run.control_rate_Hz=10000", "run.engine=exact"])).sensors)
+    snug = b.profile.segment("snug slowdown").end_s
+    window = B._window(b, B.LEAD_S, snug + B.LATER_BY_S + B.TAIL_S, None)
+    (index, jump), = [(k, j) for k, j in B.tool_jumps(b.profile, 0.0, snug - 1e-3)
+                      if j.segment == "snug slowdown"]
+    found = B.jump_bound(window, index, jump, B.DETECTION_SIGMA, window.reference(b.profile))
+    solution, result = found.bound.solution, found.bound
+    figure = solution.max_error
+    assert figure > 0.2
+    period = 1.0 / result.control_rate_Hz
+    instants = result.window_start_s + period * np.arange(len(solution.voltages_V))
+    start = solution.states[0]
+    real = _errors_under(b, b.profile, start, result.window_start_s, solution.voltages_V,
+                         result.substeps)
+    assert np.abs(real).max() <= figure + 1e-4
+    assert len(found.alternatives) == len(solution.alternative_voltages_V) > 2
+    for (moved, told), voltages in zip(found.alternatives, solution.alternative_voltages_V,
+                                       strict=True):
+        shared = B._shared_periods(instants, told - 1e-9, b.run.delay_samples * period)
+        assert 0 < shared < len(voltages)
+        np.testing.assert_allclose(voltages[:shared], solution.voltages_V[:shared], atol=1e-6)
+        errors = _errors_under(b, moved, start, result.window_start_s, voltages,
+                               result.substeps)
+        assert np.abs(errors).max() <= figure + 1e-4, (told, np.abs(errors).max())
 
 def test_bound_is_positive_below_lqg_and_grows_with_less_voltage(bench) -> None:
     """No controller beats the bound: lqg's max error over the same steps (same plant, same

@@ -18,7 +18,10 @@ moved earlier or later (SHIFTS_S, and LATER_BY_S later), each until the two are 
 first control instant at which the two sequences of measurements (current, motor angle,
 transducer torque; the same voltages, so they differ only through the tool) are
 DETECTION_SIGMA standard deviations of the white sensor errors apart (their Mahalanobis
-distance). Moving the jump both ways keeps its instant unknown to the voltages. That is a model
+distance); after that each motion has voltages of its own, and every motion's error counts over
+the whole window, so what a controller does while it cannot tell (braking early for a jump that
+may come) it pays for in the motion where the jump comes later. Moving the jump both ways keeps
+its instant unknown to the voltages. That is a model
 of a decision, not a theorem over all controllers: a controller that acts on less evidence is
 more often wrong, one that must be right in every run needs more; the figure is the worst
 jump's.
@@ -75,7 +78,7 @@ FIGURES = {
                     "tool's acceleration only from its sensors: the same voltages for the real "
                     "motion and for the same motion with the jump moved earlier or later, each "
                     "until they are told apart at {sigma:g} standard deviations of the sensor "
-                    "noise",
+                    "noise, every motion's error counted",
 }
 """What each figure bounds: the max error over these steps ({sigma}: the detection's
 distance, `BenchBound.bounds`)."""
@@ -155,7 +158,8 @@ class TrackingProblem:
 class TrackingSolution:
     """The LP's optimum: the smallest max |error| (the output's unit), the held voltages (V, one a
     period), the state at every control instant, the error at every physics step of the window,
-    and the LP's size and solve time."""
+    and the LP's size and solve time; the alternatives' voltages (V, one a period; equal to the
+    first's while they share them)."""
 
     max_error: float
     voltages_V: np.ndarray
@@ -164,6 +168,7 @@ class TrackingSolution:
     n_variables: int
     n_constraints: int
     solve_s: float
+    alternative_voltages_V: tuple[np.ndarray, ...] = ()
 
 
 def _period_maps(p: TrackingProblem, forcing: np.ndarray
@@ -263,9 +268,12 @@ def solve_tracking(p: TrackingProblem) -> TrackingSolution:
     inside = np.einsum("inm,jm->jin", powers[:s], x[:-1]) + gammas[:s] * v[:, None, None] + \
         forced[:, :s]
     error = inside.reshape(-1, nx) @ p.output_row + p.offset[:periods * s]
+    others = tuple(result.x[b * n_block + n_x:(b + 1) * n_block]
+                   for b in range(1, len(blocks)))
     return TrackingSolution(max_error=float(result.x[-1]), voltages_V=v, states=x,
                             error=error, n_variables=n_var,
-                            n_constraints=ub.shape[0] + eq.shape[0], solve_s=solve_s)
+                            n_constraints=ub.shape[0] + eq.shape[0], solve_s=solve_s,
+                            alternative_voltages_V=others)
 
 
 def _dynamics(periods: int, nx: int, phi_s: np.ndarray, gamma_s: np.ndarray, v_col: int,
@@ -620,7 +628,7 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
     """The unknown-tool figure: for every jump of the tool's acceleration in the window, the
     LP with the same motion with that jump moved (`jump_shifts`): each alternative shares the
     voltages computed until the sensors tell it from the real motion, and its error counts
-    while it does (after that the controller knows which motion it has). With the jump moved
+    over the whole window (`jump_bound`). With the jump moved
     both ways (SHIFTS_S), the voltages cannot anticipate the jump's instant: a controller that
     brakes as soon as the jump may have come brakes for the motions whose jump comes later
     too. (With one alternative, the jump LATER_BY_S later, the LP could brake at half the rate
@@ -633,30 +641,57 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
     joint's) does not make the LPs long."""
     profile = window.bench.profile
     worst, jumps = None, []
-    forcing, offset, angle = window.reference(profile)
-    period = window.bench.run.timestep_s * window.substeps
-    delay = window.bench.run.delay_samples * period
+    reference = window.reference(profile)
     for index, jump in tool_jumps(profile, window.k0 * window.bench.run.timestep_s, end_s):
-        shifts = jump_shifts(profile, index, period)
-        alternatives = []
-        for shift in shifts:
-            forcing_b, offset_b, angle_b = window.reference(later_jump(profile, index, shift))
-            told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
-            alternatives.append((forcing_b, offset_b, told))
-        jump = replace(jump, told_apart_s=alternatives[-1][2])
-        jumps.append(jump)
-        last_told = max(min(told, jump.time_s + LATER_BY_S) for *_, told in alternatives)
-        short = window.started_at(jump.time_s + min(shifts) - JUMP_LEAD_S).ended_at(
-            last_told + TAIL_S)
-        steps = slice(short.k0 - window.k0, short.k1 - window.k0)
-        shared = [(forcing_b[steps], offset_b[steps], short.times <= told + delay + 1e-12,
-                   told - 1e-9) for forcing_b, offset_b, told in alternatives]
-        bound = _solve(short, "unknown_tool", forcing[steps], offset[steps], shared)
-        if worst is None or bound.solution.max_error > worst.solution.max_error:
-            worst = replace(bound, worst_jump=f"{jump.segment} begins at {jump.time_s:.4f} s")
+        found = jump_bound(window, index, jump, sigmas, reference)
+        jumps.append(found.jump)
+        if worst is None or found.bound.solution.max_error > worst.solution.max_error:
+            worst = replace(found.bound,
+                            worst_jump=f"{jump.segment} begins at {jump.time_s:.4f} s")
     if worst is None:
         raise ScenarioError("bound: the tool's acceleration does not jump in the window")
     return replace(worst, jumps=tuple(jumps), detection_sigma=sigmas)
+
+
+@dataclass(frozen=True)
+class JumpBound:
+    """One jump's unknown-tool LP: the jump (told_apart_s: from the same jump LATER_BY_S
+    later), its figure over the jump's own window, and every alternative motion with the
+    instant (s) the sensors tell it from the real one, in the LP's order."""
+
+    jump: ToolJump
+    bound: BenchBound
+    alternatives: tuple[tuple[SpeedProfile, float], ...]
+
+
+def jump_bound(window: _Window, index: int, jump: ToolJump, sigmas: float,
+               reference: tuple[np.ndarray, np.ndarray, np.ndarray]) -> JumpBound:
+    """The LP of the jump at the end of segment `index` (`unknown_tool_bound`); reference:
+    the window's `reference` of the real motion. Every alternative's error counts over the
+    whole window: once told apart, the controller knows which motion it has (its voltages are
+    its own from then on), but it still has to make up, in that motion, for what it did while
+    it could not tell, so a controller that brakes early for a jump that may come pays for it
+    where the jump comes later."""
+    profile = window.bench.profile
+    forcing, offset, angle = reference
+    period = window.bench.run.timestep_s * window.substeps
+    shifts = jump_shifts(profile, index, period)
+    motions, alternatives = [], []
+    for shift in shifts:
+        moved = later_jump(profile, index, shift)
+        forcing_b, offset_b, angle_b = window.reference(moved)
+        told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
+        motions.append((moved, told))
+        alternatives.append((forcing_b, offset_b, told))
+    last_told = max(min(told, jump.time_s + LATER_BY_S) for *_, told in alternatives)
+    short = window.started_at(jump.time_s + min(shifts) - JUMP_LEAD_S).ended_at(
+        last_told + TAIL_S)
+    steps = slice(short.k0 - window.k0, short.k1 - window.k0)
+    counted = np.ones(len(short.times), bool)
+    shared = [(forcing_b[steps], offset_b[steps], counted, told - 1e-9)
+              for forcing_b, offset_b, told in alternatives]
+    bound = _solve(short, "unknown_tool", forcing[steps], offset[steps], shared)
+    return JumpBound(replace(jump, told_apart_s=alternatives[-1][2]), bound, tuple(motions))
 
 
 def jump_shifts(profile: SpeedProfile, index: int, period_s: float) -> list[float]:
