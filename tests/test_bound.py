@@ -165,11 +165,11 @@ def test_unknown_tool_voltages_keep_every_motion_within_the_figure(bench) -> Non
     """The unknown-tool LP is a strategy a controller could follow: the real motion and each
     alternative (the jump moved) get the same voltages until the sensors tell them apart and
     their own after, and on the continuous bench (solve_ivp) every motion's error stays within
-    the figure at every physics step of the jump's window, after they are told apart too. A
-    figure that counted an alternative's error only while the voltages were shared let the LP
-    brake early for a jump that may come and never pay for it in the motion where it comes
-    later (the slow-down's start at 10 kHz: 0.213 Nm then, the later motion's error driven to
-    420 Nm once told apart; 0.288 Nm counted)."""
+    the figure while shared and, in a motion whose jump comes later, after they are told apart
+    until its jump. A figure that counted an alternative's error only while the voltages were
+    shared let the LP brake early for a jump that may come and never pay for it in the motion
+    where it comes later (the slow-down's start at 10 kHz: 0.213 Nm then, the 2 ms later
+    motion's error driven to 420 Nm once told apart)."""
     from jointsim.studies import bound as B
 
     _, quiet = bench
@@ -190,14 +190,20 @@ def test_unknown_tool_voltages_keep_every_motion_within_the_figure(bench) -> Non
                          result.substeps)
     assert np.abs(real).max() <= figure + 1e-4
     assert len(found.alternatives) == len(solution.alternative_voltages_V) > 2
-    for (moved, told), voltages in zip(found.alternatives, solution.alternative_voltages_V,
-                                       strict=True):
-        shared = B._shared_periods(instants, told - 1e-9, b.run.delay_samples * period)
+    delay = b.run.delay_samples * period
+    times = result.window_start_s + b.run.timestep_s * np.arange(len(real))
+    for (moved, told, shift), voltages in zip(found.alternatives,
+                                              solution.alternative_voltages_V, strict=True):
+        shared = B._shared_periods(instants, told - 1e-9, delay)
         assert 0 < shared < len(voltages)
         np.testing.assert_allclose(voltages[:shared], solution.voltages_V[:shared], atol=1e-6)
         errors = _errors_under(b, moved, start, result.window_start_s, voltages,
                                result.substeps)
-        assert np.abs(errors).max() <= figure + 1e-4, (told, np.abs(errors).max())
+        # while shared and, where the jump comes later, until it comes
+        counted = times <= max(told + delay, jump.time_s + shift) + 1e-12
+        assert np.abs(errors[counted]).max() <= figure + 1e-4, (shift, told)
+        if shift >= B.LATER_BY_S:
+            assert times[counted][-1] > told + 1e-3  # long after the motions are told apart
 
 def test_bound_is_positive_below_lqg_and_grows_with_less_voltage(bench) -> None:
     """No controller beats the bound: lqg's max error over the same steps (same plant, same
@@ -492,16 +498,16 @@ def test_unknown_tool_figure_does_not_need_the_whole_lead(bench, monkeypatch) ->
 
 def test_a_figure_whose_window_starts_after_snug_reports_no_error_before_it(
         bench, monkeypatch) -> None:
-    """The unknown-tool figure of the jumps after snug only (the first stop's and the pause's)
-    has LPs that start after snug: its error before snug is none (null in the JSON, '-' in the
+    """The unknown-tool figure of the jumps whose LPs start after snug only (the pause's, more
+    than JUMP_LEAD_S after it): its error before snug is none (null in the JSON, '-' in the
     summary), not a crash; the other figures start before snug and have one."""
     from jointsim.studies import bound as B
 
     noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
     every_jump = B.tool_jumps
+    after = noisy.profile.segment("snug slowdown").end_s + B.JUMP_LEAD_S + 1e-3
     monkeypatch.setattr(B, "tool_jumps", lambda *args: [
-        (index, jump) for index, jump in every_jump(*args)
-        if jump.time_s > noisy.profile.segment("snug slowdown").end_s])
+        (index, jump) for index, jump in every_jump(*args) if jump.time_s > after])
     monkeypatch.setattr(B, "SHIFTS_S", (2e-4,))
     figure = B.bench_bound(noisy, "unknown_tool", end_s=B.figure_end_s(noisy))
     assert figure.window_start_s > figure.snug_s

@@ -18,13 +18,12 @@ moved earlier or later (SHIFTS_S, and LATER_BY_S later), each until the two are 
 first control instant at which the two sequences of measurements (current, motor angle,
 transducer torque; the same voltages, so they differ only through the tool) are
 DETECTION_SIGMA standard deviations of the white sensor errors apart (their Mahalanobis
-distance); after that each motion has voltages of its own, and every motion's error counts over
-the whole window, so what a controller does while it cannot tell (braking early for a jump that
-may come) it pays for in the motion where the jump comes later. Moving the jump both ways keeps
-its instant unknown to the voltages. That is a model
-of a decision, not a theorem over all controllers: a controller that acts on less evidence is
-more often wrong, one that must be right in every run needs more; the figure is the worst
-jump's.
+distance); after that each motion has voltages of its own, and a motion whose jump comes later
+keeps counting its error until its jump, so what a controller does while it cannot tell
+(braking early for a jump that may come) it pays for where the jump comes later. Moving the
+jump both ways keeps its instant unknown to the voltages. That is a model of a decision, not a
+theorem over all controllers: a controller that acts on less evidence is more often wrong, one
+that must be right in every run needs more; the figure is the worst jump's.
 
 The plant is the exact engine's: `exact.discretise` of `exact.linear_model` gives, per physics
 step h, x[k+1] = Phi x[k] + gamma v[k] + g[k] with the tool forcing g[k]. The decision variables
@@ -78,7 +77,7 @@ FIGURES = {
                     "tool's acceleration only from its sensors: the same voltages for the real "
                     "motion and for the same motion with the jump moved earlier or later, each "
                     "until they are told apart at {sigma:g} standard deviations of the sensor "
-                    "noise, every motion's error counted",
+                    "noise, a later jump's motion counted until its jump",
 }
 """What each figure bounds: the max error over these steps ({sigma}: the detection's
 distance, `BenchBound.bounds`)."""
@@ -657,21 +656,24 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
 class JumpBound:
     """One jump's unknown-tool LP: the jump (told_apart_s: from the same jump LATER_BY_S
     later), its figure over the jump's own window, and every alternative motion with the
-    instant (s) the sensors tell it from the real one, in the LP's order."""
+    instant (s) the sensors tell it from the real one and how much later its jump comes (s;
+    negative: earlier), in the LP's order."""
 
     jump: ToolJump
     bound: BenchBound
-    alternatives: tuple[tuple[SpeedProfile, float], ...]
+    alternatives: tuple[tuple[SpeedProfile, float, float], ...]
 
 
 def jump_bound(window: _Window, index: int, jump: ToolJump, sigmas: float,
                reference: tuple[np.ndarray, np.ndarray, np.ndarray]) -> JumpBound:
     """The LP of the jump at the end of segment `index` (`unknown_tool_bound`); reference:
-    the window's `reference` of the real motion. Every alternative's error counts over the
-    whole window: once told apart, the controller knows which motion it has (its voltages are
-    its own from then on), but it still has to make up, in that motion, for what it did while
-    it could not tell, so a controller that brakes early for a jump that may come pays for it
-    where the jump comes later."""
+    the window's `reference` of the real motion. Once told apart, the controller knows which
+    motion it has (its voltages are its own from then on), but in a motion whose jump comes
+    later it still has to make up for what it did while it could not tell, before that jump
+    comes: an alternative's error counts while the voltages are shared and, where its jump
+    comes later, until its jump, so that a controller that brakes early for a jump that may
+    come pays for it where the jump comes later (where it came earlier, braking early only
+    helped)."""
     profile = window.bench.profile
     forcing, offset, angle = reference
     period = window.bench.run.timestep_s * window.substeps
@@ -681,15 +683,16 @@ def jump_bound(window: _Window, index: int, jump: ToolJump, sigmas: float,
         moved = later_jump(profile, index, shift)
         forcing_b, offset_b, angle_b = window.reference(moved)
         told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
-        motions.append((moved, told))
-        alternatives.append((forcing_b, offset_b, told))
-    last_told = max(min(told, jump.time_s + LATER_BY_S) for *_, told in alternatives)
+        motions.append((moved, told, shift))
+        alternatives.append((forcing_b, offset_b, told, shift))
+    last_told = max(min(told, jump.time_s + LATER_BY_S) for _, _, told, _ in alternatives)
     short = window.started_at(jump.time_s + min(shifts) - JUMP_LEAD_S).ended_at(
         last_told + TAIL_S)
     steps = slice(short.k0 - window.k0, short.k1 - window.k0)
-    counted = np.ones(len(short.times), bool)
-    shared = [(forcing_b[steps], offset_b[steps], counted, told - 1e-9)
-              for forcing_b, offset_b, told in alternatives]
+    delay = window.bench.run.delay_samples * period
+    shared = [(forcing_b[steps], offset_b[steps],
+               short.times <= max(told + delay, jump.time_s + shift) + 1e-12, told - 1e-9)
+              for forcing_b, offset_b, told, shift in alternatives]
     bound = _solve(short, "unknown_tool", forcing[steps], offset[steps], shared)
     return JumpBound(replace(jump, told_apart_s=alternatives[-1][2]), bound, tuple(motions))
 
