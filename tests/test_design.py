@@ -187,7 +187,8 @@ def test_design_refuses_bad_options(option, tmp_path, capsys):
 
 def test_check_verdict_follows_the_bound():
     """check's verdict: a bound (with anticipation) above the R1 limit means no controller
-    can meet R1 whatever the quasi-static demands say; without anticipation only informs."""
+    can meet R1 whatever the quasi-static demands say; without anticipation only informs, and
+    an unknown-tool figure above it says that R1 needs the tool's motion known in advance."""
     from jointsim.studies.check import assess, format_report
 
     report = assess(MODELS / "test_joint.xml", bound=False)
@@ -197,6 +198,13 @@ def test_check_verdict_follows_the_bound():
         {"figure": "window", "anticipation": True, "bound_Nm": 0.5 * limit},
         {"figure": "causal", "anticipation": False, "bound_Nm": 2.0 * limit}))
     assert only_causal.feasible and "OUT OF REACH" in format_report(only_causal)
+    assert "learns of its jumps through the sensors" not in format_report(only_causal)
+    sensed = replace(report, bounds=(
+        {"figure": "window", "anticipation": True, "bound_Nm": 0.5 * limit},
+        {"figure": "unknown_tool", "anticipation": False, "bound_Nm": 1.02 * limit}))
+    assert sensed.feasible
+    assert "one that learns of its jumps through the sensors cannot keep" in \
+        format_report(sensed)
     beyond = replace(report, bounds=(
         {"figure": "window", "anticipation": True, "bound_Nm": 1.2 * limit},))
     assert not beyond.feasible

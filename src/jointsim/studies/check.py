@@ -107,6 +107,13 @@ class CheckReport:
         return all(b["bound_Nm"] <= self.r1_limit_Nm for b in self.bounds if b["anticipation"])
 
     @property
+    def sensed_tool_bound_Nm(self) -> float | None:
+        """The unknown-tool figure (a controller that learns of the tool's jumps through its
+        sensors), Nm; None when not computed."""
+        figures = [b["bound_Nm"] for b in self.bounds if b["figure"] == "unknown_tool"]
+        return max(figures) if figures else None
+
+    @property
     def feasible(self) -> bool:
         limit = self.plant.voltage_limit_V
         return all(abs(d.voltage_V) <= limit for d in self.demands) and self.within_bound
@@ -287,6 +294,10 @@ def format_report(r: CheckReport) -> str:
                      f"above the {r.r1_limit_Nm:g} Nm limit")
     elif not r.feasible:
         lines.append("  verdict: this drivetrain cannot follow the tightening at its voltage limit")
+    elif (r.sensed_tool_bound_Nm or 0.0) > r.r1_limit_Nm:
+        lines.append(f"  verdict: R1 only for a controller that knows the tool's motion in "
+                     f"advance: one that learns of its jumps through the sensors cannot keep "
+                     f"within {r.r1_limit_Nm:g} Nm (unknown_tool {r.sensed_tool_bound_Nm:.3f} Nm)")
     return "\n".join(lines)
 
 
