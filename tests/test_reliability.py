@@ -209,7 +209,9 @@ def test_a_killed_evaluate_leaves_no_process_behind(tmp_path):
 @linux_only
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_an_interrupted_evaluate_ends_at_once_keeping_finished_rows(tmp_path, signum):
-    proc = _start_evaluate(tmp_path, *SHORT_ARGS)
+    # Enough runs (about 100, half a minute) that a loaded machine, slow to notice the first
+    # row, cannot let the evaluation finish before it is interrupted.
+    proc = _start_evaluate(tmp_path, *SHORT_ARGS, "--seeds", "80")
     rows = tmp_path / "ev" / "rows.jsonl"
     try:
         wait_until(lambda: rows.is_file() and rows.read_text().count("\n") >= 1, 240,
