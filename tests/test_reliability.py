@@ -48,7 +48,15 @@ def jointsim(*args: str, cwd: Path, env: dict | None = None, timeout: float = 30
 def start(*args: str, cwd: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONWARNINGS="ignore", PYTHONUNBUFFERED="1")
     return subprocess.Popen([sys.executable, "-m", "jointsim.cli", *args], cwd=cwd, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_interruptible)
+
+
+def _interruptible() -> None:
+    """In the child: Ctrl-C's default action, as in a terminal. A test run started in the
+    background by a shell without job control inherits SIGINT ignored, and Python then never
+    raises KeyboardInterrupt."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def free_port() -> int:
@@ -209,9 +217,7 @@ def test_a_killed_evaluate_leaves_no_process_behind(tmp_path):
 @linux_only
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_an_interrupted_evaluate_ends_at_once_keeping_finished_rows(tmp_path, signum):
-    # Enough runs (about 100, half a minute) that a loaded machine, slow to notice the first
-    # row, cannot let the evaluation finish before it is interrupted.
-    proc = _start_evaluate(tmp_path, *SHORT_ARGS, "--seeds", "80")
+    proc = _start_evaluate(tmp_path, *SHORT_ARGS)
     rows = tmp_path / "ev" / "rows.jsonl"
     try:
         wait_until(lambda: rows.is_file() and rows.read_text().count("\n") >= 1, 240,
