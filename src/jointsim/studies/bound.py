@@ -627,17 +627,16 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
     """The unknown-tool figure: for every jump of the tool's acceleration in the window, the
     LP with the same motion with that jump moved (`jump_shifts`): each alternative shares the
     voltages computed until the sensors tell it from the real motion, and its error counts
-    over the whole window (`jump_bound`). With the jump moved
-    both ways (SHIFTS_S), the voltages cannot anticipate the jump's instant: a controller that
-    brakes as soon as the jump may have come brakes for the motions whose jump comes later
-    too. (With one alternative, the jump LATER_BY_S later, the LP could brake at half the rate
-    exactly from the real jump's instant on, knowing when it would come.) The window of each
-    jump ends TAIL_S after the last alternative is told apart. The figure is the worst
-    jump's; `jumps` of the result lists every jump and when it is told from the same jump
-    LATER_BY_S later. A jump more than
-    JUMP_LEAD_S after the window's start has its LP start JUMP_LEAD_S before the earliest
-    alternative's, in a free state (a relaxation), so that a long first stage (the soft
-    joint's) does not make the LPs long."""
+    while it does and, where its jump comes later, until that jump (`jump_bound`). With the
+    jump moved both ways (SHIFTS_S), the voltages cannot anticipate the jump's instant: a
+    controller that brakes as soon as the jump may have come brakes for the motions whose jump
+    comes later too. (With one alternative, the jump LATER_BY_S later, the LP could brake at
+    half the rate exactly from the real jump's instant on, knowing when it would come.) The
+    window of each jump ends TAIL_S after the last alternative is told apart. The figure is the
+    worst jump's; `jumps` of the result lists every jump and when it is told from the same jump
+    LATER_BY_S later. A jump more than JUMP_LEAD_S after the window's start has its LP start
+    JUMP_LEAD_S before the earliest alternative's, in a free state (a relaxation), so that a
+    long first stage (the soft joint's) does not make the LPs long."""
     profile = window.bench.profile
     worst, jumps = None, []
     reference = window.reference(profile)
@@ -678,23 +677,23 @@ def jump_bound(window: _Window, index: int, jump: ToolJump, sigmas: float,
     forcing, offset, angle = reference
     period = window.bench.run.timestep_s * window.substeps
     shifts = jump_shifts(profile, index, period)
-    motions, alternatives = [], []
+    alternatives = []  # (motion, its forcing and error offset, told apart at, shift)
     for shift in shifts:
         moved = later_jump(profile, index, shift)
         forcing_b, offset_b, angle_b = window.reference(moved)
         told = told_apart_at(window, (forcing, angle), (forcing_b, angle_b), sigmas)
-        motions.append((moved, told, shift))
-        alternatives.append((forcing_b, offset_b, told, shift))
-    last_told = max(min(told, jump.time_s + LATER_BY_S) for _, _, told, _ in alternatives)
+        alternatives.append((moved, forcing_b, offset_b, told, shift))
+    last_told = max(min(told, jump.time_s + LATER_BY_S) for *_, told, _ in alternatives)
     short = window.started_at(jump.time_s + min(shifts) - JUMP_LEAD_S).ended_at(
         last_told + TAIL_S)
     steps = slice(short.k0 - window.k0, short.k1 - window.k0)
     delay = window.bench.run.delay_samples * period
     shared = [(forcing_b[steps], offset_b[steps],
                short.times <= max(told + delay, jump.time_s + shift) + 1e-12, told - 1e-9)
-              for forcing_b, offset_b, told, shift in alternatives]
+              for _, forcing_b, offset_b, told, shift in alternatives]
     bound = _solve(short, "unknown_tool", forcing[steps], offset[steps], shared)
-    return JumpBound(replace(jump, told_apart_s=alternatives[-1][2]), bound, tuple(motions))
+    motions = tuple((moved, told, shift) for moved, _, _, told, shift in alternatives)
+    return JumpBound(replace(jump, told_apart_s=alternatives[-1][3]), bound, motions)
 
 
 def jump_shifts(profile: SpeedProfile, index: int, period_s: float) -> list[float]:
