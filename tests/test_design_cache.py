@@ -1,9 +1,11 @@
 """The design cache: a cached controller runs bit-identically to a freshly designed one, skips
 python-control, and never serves a design made from other inputs or a damaged file."""
 
+import os
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,3 +77,23 @@ def test_a_stored_design_holds_compiled_functions_by_name_not_as_numba_pickles(t
     payload = stored.read_bytes()
     assert b"lqg_update" in payload
     assert b"numba.core.serialize" not in payload
+
+
+def test_a_design_does_not_depend_on_the_processs_blas_threads(tmp_path):
+    """The CLI runs one BLAS thread, a Python session the machine's: the full-chain design, whose
+    badly conditioned Riccati equations amplify OpenBLAS's thread-dependent rounding (1.8e-8
+    relative in its jump filter before the fix), must come out bit-identical in both."""
+    code = ("import hashlib, numpy as np\n"
+            "from jointsim.io.scenario import build_bench, load_scenario\n"
+            "scenario = load_scenario('models/scenarios/three_mass_two_stage_hard.toml')\n"
+            "bench = build_bench(scenario)\n"
+            "print(hashlib.sha256(bench.controller.kernel_params.tobytes()).hexdigest())")
+    digests = []
+    for threads in ("1", "2"):
+        env = {**os.environ, "JOINTSIM_CACHE_DIR": "off", "OPENBLAS_NUM_THREADS": threads,
+               "OMP_NUM_THREADS": threads}
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              env=env, cwd=Path(__file__).parents[1], timeout=300)
+        assert done.returncode == 0, done.stderr
+        digests.append(done.stdout.strip())
+    assert digests[0] == digests[1]

@@ -9,6 +9,7 @@ from typing import Any
 
 from jointsim.controllers.base import Controller, DesignContext
 from jointsim.controllers.constant import ConstantController, ConstantParams
+from jointsim.controllers.design import single_blas_thread
 from jointsim.controllers.ff import FFController, FFParams
 from jointsim.controllers.ff_current import FFCurrentController, FFCurrentParams
 from jointsim.controllers.lqg import LQGController, LQGParams
@@ -26,8 +27,10 @@ CONTROLLERS: dict[str, tuple[type, type[Controller]]] = {
 
 
 def build_controller(name: str, params: Any, context: DesignContext) -> Controller:
-    """Design the named controller for `context` with its validated parameters."""
-    return CONTROLLERS[name][1](context, params)
+    """Design the named controller for `context` with its validated parameters, on one BLAS
+    thread (`design.single_blas_thread`: the same design in every process)."""
+    with single_blas_thread():
+        return CONTROLLERS[name][1](context, params)
 
 
 __all__ = ["CONTROLLERS", "Controller", "DesignContext", "build_controller"]

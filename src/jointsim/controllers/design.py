@@ -16,6 +16,8 @@ classes here, by Python callers; the classes hold no second copy of the formulas
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +33,28 @@ from jointsim.joints.laws import (
     python_law,
 )
 from jointsim.physics.drivetrain import DrivetrainParameters
+
+
+@contextmanager
+def single_blas_thread(for_design: bool = True) -> Iterator[None]:
+    """Hold the BLAS libraries to one thread until the block ends. for_design: load those of
+    python-control and scipy first (slycot's and scipy's own OpenBLAS; about 1 s), since the
+    limit holds only the libraries loaded when the block begins; False: numpy's and whatever
+    else is loaded.
+
+    OpenBLAS rounds differently with one thread and with two (scipy's expm, the Riccati
+    solvers), and a badly conditioned design amplifies that: the three_mass chain's jump
+    filter came out 1.8e-8 apart (relative) with one and two threads, its traces 1e-13
+    apart. The CLI and its workers run one BLAS thread, a Python session the machine's, and
+    they share the design cache, so without this a scenario's trace would depend on which
+    process designed it first."""
+    if for_design:
+        import control  # noqa: F401
+        import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 @dataclass(frozen=True)

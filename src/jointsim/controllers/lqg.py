@@ -77,6 +77,7 @@ from jointsim.controllers.design import (
     clamp,
     feedforward_current,
     reference_values,
+    single_blas_thread,
     smoothed_derivatives,
     zoh,
 )
@@ -631,6 +632,10 @@ class LQGController(KernelController):
         """Fit the motor to `history` and, where the fit is sound, go on as this controller
         designed with the fitted J_m, k_m, R and L (or k_m, R and L; its estimates carry
         over)."""
+        with single_blas_thread(for_design=False):
+            return self._adapted(history)
+
+    def _adapted(self, history: np.ndarray) -> np.ndarray | None:
         context = self.context
         fit, refusal = self._motor_fit(history)
         self.adaptation = {"identified_at_s": history.shape[0] * context.period_s,
@@ -645,7 +650,8 @@ class LQGController(KernelController):
             self.adaptation["identification"] = "confirmed the believed model: kept"
             return None
         fitted = replace(context, plant=replace(context.plant, **fit.as_parameters()))
-        params = type(self)(fitted, self.params).kernel_params
+        with single_blas_thread():
+            params = type(self)(fitted, self.params).kernel_params
         self.use_params(params)
         return params
 
