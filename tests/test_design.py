@@ -153,7 +153,7 @@ def test_design_finds_the_optimum_a_brute_force_grid_finds():
     best = int(np.argmin(scores))
     assert 0 < best < len(grid) - 1  # an interior optimum: there is something to find
     found, history = design.design(problem, LQGParams(tool_jerk_psd=1e8), evaluations=16)
-    found_score = min(entry["worst_Nm"] for entry in history)
+    found_score = min(entry["figure_Nm"] for entry in history)
     assert found_score <= scores[best] + 1e-6
     assert abs(np.log10(found.tool_jerk_psd / grid[best])) <= 0.5 + 1e-9
 
@@ -337,3 +337,12 @@ def test_the_shipped_10khz_scenario_meets_r0_more_often_than_the_20khz_detector_
         passes.append((sum(m["R0_pass"] for m in runs), sum(m["R1_pass"] for m in runs)))
     (r0_set, r1_set), (r0_default, r1_default) = passes
     assert r0_set > r0_default and r1_set >= r1_default
+
+
+def test_the_tail_statistic_averages_the_worst_tenth_of_the_cases():
+    rows = [{"score_Nm": 0.1 * k} for k in range(1, 21)]  # 0.1 .. 2.0 Nm, 20 cases
+    assert design.figure(rows) == design.worst(rows) == pytest.approx(2.0)
+    assert design.figure(rows, "tail") == pytest.approx((2.0 + 1.9) / 2)
+    assert design.figure(rows[:5], "tail") == pytest.approx(0.5)  # at least one case
+    failed = rows + [{"score_Nm": design.FAILED_SCORE_NM}]  # 21 cases: the worst three
+    assert design.figure(failed, "tail") == pytest.approx((10.0 + 2.0 + 1.9) / 3)

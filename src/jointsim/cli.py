@@ -314,6 +314,10 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
     design.add_argument("--objective", default="both", choices=("both", "r1"),
                         help="what a case scores: both, its largest error before and after "
                              "snug (R0 and R1); r1, after snug only (the study's requirement)")
+    design.add_argument("--statistic", default="worst", choices=("worst", "tail"),
+                        help="a design's figure over its cases: worst, the worst case's score; "
+                             "tail, the mean of the worst tenth (fits the searched seeds' noise "
+                             "less)")
     design.add_argument("--check-seeds", type=int, default=10,
                         help="check the start and the winner on this many noise seeds the "
                              "search never saw, per profile (0: no check)")

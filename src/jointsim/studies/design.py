@@ -95,6 +95,16 @@ DESIGNED = ("lqg", "preview")
 OBJECTIVES = {"both": "max(R0, R1)", "r1": "R1"}
 """What a case scores (Nm): its largest error before and after snug, or after snug only."""
 
+STATISTICS = {"worst": "the worst case's score",
+              "tail": "the mean of the worst tenth of the cases' scores"}
+"""What a design's figure over its cases is (`figure`): with seeds among the cases, the worst
+is one extreme draw of the noise, and a search on it fits those seeds (two_stage_hard_10k
+designed on 60 seeds: 0.697 -> 0.624 Nm on them, but held out worst 0.707 -> 0.809 and R1 met
+in 89 of 100 seeds against 98); the tail's mean moves with the spread of the errors, not with
+one seed's draw."""
+TAIL_FRACTION = 0.1
+"""The share of the cases (the worst ones, at least one) the tail statistic averages."""
+
 FAILED_SCORE_NM = 10.0
 """The least score of a case that diverged or failed (Nm)."""
 
@@ -123,6 +133,7 @@ class Problem:
     searched: tuple[str, ...]
     controller: str = "lqg"
     objective: str = "both"
+    statistic: str = "worst"
 
     def params(self, start: LQGParams, logs: np.ndarray) -> LQGParams:
         """The start with the searched values set from their logarithms (kept in range)."""
@@ -209,6 +220,15 @@ def worst(rows: Sequence[dict[str, Any]]) -> float:
     return max(row["score_Nm"] for row in rows)
 
 
+def figure(rows: Sequence[dict[str, Any]], statistic: str = "worst") -> float:
+    """A design's figure over its cases' rows (Nm; STATISTICS): the worst score, or the mean
+    of the worst TAIL_FRACTION of the scores."""
+    if statistic == "worst":
+        return worst(rows)
+    scores = sorted((row["score_Nm"] for row in rows), reverse=True)
+    return float(np.mean(scores[:max(1, math.ceil(TAIL_FRACTION * len(scores)))]))
+
+
 def nelder_mead(objective: Callable[[np.ndarray], float], start: np.ndarray,
                 evaluations: int, step: float = math.log(3.0)) -> tuple[np.ndarray, float]:
     """Minimise `objective` from `start` (logarithms) by Nelder-Mead within `evaluations`
@@ -225,7 +245,8 @@ def nelder_mead(objective: Callable[[np.ndarray], float], start: np.ndarray,
 
 @dataclass
 class Search:
-    """The objective with its history: every candidate's searched values and worst score."""
+    """The objective with its history: every candidate's searched values and figure
+    (`figure`, the problem's statistic)."""
 
     problem: Problem
     start: LQGParams
@@ -234,20 +255,20 @@ class Search:
 
     def __call__(self, logs: np.ndarray) -> float:
         params = self.problem.params(self.start, logs)
-        value = worst(evaluate(self.problem, params))
+        value = figure(evaluate(self.problem, params), self.problem.statistic)
         entry = {name: getattr(params, name) for name in self.problem.searched}
-        self.history.append({**entry, "worst_Nm": value})
-        self.report(f"  design {len(self.history):3d}: worst {value:.4f} Nm")
+        self.history.append({**entry, "figure_Nm": value})
+        self.report(f"  design {len(self.history):3d}: {self.problem.statistic} {value:.4f} Nm")
         return value
 
     def best(self) -> LQGParams:
-        entry = min(self.history, key=lambda e: e["worst_Nm"])
+        entry = min(self.history, key=lambda e: e["figure_Nm"])
         return replace(self.start, **{name: entry[name] for name in self.problem.searched})
 
 
 def design(problem: Problem, start: LQGParams, evaluations: int,
            report: Callable[[str], None] = lambda text: None) -> tuple[LQGParams, list[dict]]:
-    """The searched parameters that minimise the worst score over the problem's cases (the
+    """The searched parameters that minimise the figure over the problem's cases (the
     best candidate evaluated; the start is the first) and the search's history."""
     search = Search(problem, start, [], report)
     logs = np.array([math.log(getattr(start, name)) for name in problem.searched])
@@ -269,13 +290,13 @@ def finalists(problem: Problem, start: LQGParams, start_rows: list[dict[str, Any
     """The best of the start and the search's `count` best candidates on every case: the
     search saw only the worst corners of the start, another corner may fail a candidate."""
     best, best_rows = start, start_rows
-    ranked = sorted(history, key=lambda entry: entry["worst_Nm"])[:count]
+    ranked = sorted(history, key=lambda entry: entry["figure_Nm"])[:count]
     for entry in ranked:
         params = replace(start, **{name: entry[name] for name in problem.searched})
         if params == start:
             continue
         rows = evaluate(problem, params, every)
-        if worst(rows) < worst(best_rows):
+        if figure(rows, problem.statistic) < figure(best_rows, problem.statistic):
             best, best_rows = params, rows
     return best, best_rows
 
@@ -334,7 +355,7 @@ def _drivable(source: Path, user: Sequence, profile: str, report: Callable[[str]
 def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
                   start: LQGParams, searched: Sequence[str],
                   report: Callable[[str], None], profiles: Sequence[str] = tuple(PROFILES),
-                  controller: str = "lqg", objective: str = "both"
+                  controller: str = "lqg", objective: str = "both", statistic: str = "worst"
                   ) -> tuple[Problem, list[dict[str, Any]]]:
     """The problem, with the `corners` worst corners of the start kept (and their rows)."""
     probe = load_scenario(source, list(user))
@@ -346,7 +367,8 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
     seed = probe.run.seed
     cases = [DesignCase(profile, s) for profile in profiles for s in range(seeds)]
     everything = [DesignCase("scenario", seed, corner_label(c)) for c in CORNERS]
-    problem = Problem(scenarios, benches, cases, tuple(searched), controller, objective)
+    problem = Problem(scenarios, benches, cases, tuple(searched), controller, objective,
+                      statistic)
     if corners == 0:
         return problem, []
     rows = evaluate(problem, start, everything)
@@ -409,12 +431,13 @@ def cmd_design(args: argparse.Namespace) -> int:
     name = args.controller
     start = probe.controller_params if probe.controller == name else CONTROLLERS[name][0]()
     say(f"jointsim design: {name} for {run_label(probe)} (drivetrain {probe.drivetrain.name}, "
-        f"delay {probe.run.delay_samples} sample), minimising the worst "
-        f"{OBJECTIVES[args.objective]}")
+        f"delay {probe.run.delay_samples} sample), minimising "
+        f"{STATISTICS[args.statistic]} ({OBJECTIVES[args.objective]})")
     profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     searched = searched_names(start)
     problem, corner_rows = build_problem(source, user, args.seeds, args.corners, start,
-                                         searched, say, profiles, name, args.objective)
+                                         searched, say, profiles, name, args.objective,
+                                         args.statistic)
     engine = problem.scenarios["scenario"].run.engine
     kept = [key for key in SEARCHED if key not in searched and hasattr(start, key)]
     say(f"  {len(problem.cases)} cases per design on the {engine} engine; searching "
@@ -425,8 +448,9 @@ def cmd_design(args: argparse.Namespace) -> int:
     every = list(dict.fromkeys(every))
     start_rows = evaluate(problem, start, every)
     best, best_rows = finalists(problem, start, start_rows, history, every, FINALISTS)
-    say(f"  the {FINALISTS} best designs on every case (all 16 corners): the winner scores "
-        f"{worst(best_rows):.4f} Nm, the start {worst(start_rows):.4f} Nm")
+    say(f"  the {FINALISTS} best designs on every case (all 16 corners): the winner's "
+        f"{args.statistic} {figure(best_rows, args.statistic):.4f} Nm, the start's "
+        f"{figure(start_rows, args.statistic):.4f} Nm")
     mujoco = replace(problem.scenarios["scenario"],
                      run=replace(problem.scenarios["scenario"].run, engine="mujoco"))
     check = run_bench(mujoco, replace(build_bench(mujoco), controller=build_controller(
@@ -461,6 +485,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     (out / "scenario.toml").write_text(resolved_toml(designed))
     report = {"drivetrain": str(probe.drivetrain), "label": run_label(probe), "engine": engine,
               "controller": name, "objective": OBJECTIVES[args.objective],
+              "statistic": STATISTICS[args.statistic],
               "searched": list(searched),
               "profiles": {k: list(PROFILES[k]) for k in problem.scenarios},
               "start": to_mapping(start), "designed": to_mapping(best),
