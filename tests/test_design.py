@@ -263,7 +263,7 @@ def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_pat
 @pytest.mark.parametrize("name", ["direct_drive", "three_mass"])
 def test_shipped_designed_scenarios_run_every_seed_they_were_designed_for(name):
     """The scenarios with lqg designed for a drivetrain load it by its relative path, run the
-    designed weights (not the defaults) and complete in both design seeds, within R2 and
+    designed weights (not the defaults) and complete in design seeds 0 and 1, within R2 and
     with R1 in the range their design reached (about 0.7 Nm; the default weights diverge or
     reach 0.9 Nm there)."""
     path = MODELS / "scenarios" / f"{name}_two_stage_hard.toml"
@@ -346,3 +346,16 @@ def test_the_tail_statistic_averages_the_worst_tenth_of_the_cases():
     assert design.figure(rows[:5], "tail") == pytest.approx(0.5)  # at least one case
     failed = rows + [{"score_Nm": design.FAILED_SCORE_NM}]  # 21 cases: the worst three
     assert design.figure(failed, "tail") == pytest.approx((10.0 + 2.0 + 1.9) / 3)
+
+
+def test_the_shipped_three_mass_design_drives_the_fast_profile_without_a_limit_cycle():
+    """Designed on the scenario's profile only, three_mass's lqg must still complete the
+    1000/400 rpm tool (back-emf about 108 V of the 300 V): its design on 6 seeds, whose
+    voltage noise saturated a quarter of the samples, went into a saturated limit cycle
+    there in every seed."""
+    path = MODELS / "scenarios" / "three_mass_two_stage_hard.toml"
+    scenario = load_scenario(path, [*design.PROFILES["fast"], "run.seed=1001",
+                                    'run.engine="exact"'])
+    metrics = run_bench(scenario, build_bench(scenario)).metrics
+    assert metrics["status"] == "completed", metrics["message"]
+    assert metrics["voltage_saturation_fraction"] < 0.2
