@@ -263,11 +263,11 @@ def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_pat
 @pytest.mark.parametrize("name", ["direct_drive", "three_mass"])
 def test_shipped_designed_scenarios_run_every_seed_they_were_designed_for(name):
     """The scenarios with lqg designed for a drivetrain load it by its relative path, run the
-    designed weights (not the defaults) and complete in design seeds 0 and 1, within R2 and
+    designed weights (not the defaults) and complete in design seeds 0, 1 and 8, within R2 and
     with R1 in the range their design reached (about 0.7 Nm; the default weights diverge or
-    reach 0.9 Nm there)."""
+    reach 0.9 Nm there; direct_drive's design on 6 seeds diverged in seed 8)."""
     path = MODELS / "scenarios" / f"{name}_two_stage_hard.toml"
-    for seed in (0, 1):
+    for seed in (0, 1, 8):
         scenario = load_scenario(path, [f"run.seed={seed}", 'run.engine="exact"'])
         assert scenario.drivetrain.name == f"{name}.xml"
         assert scenario.controller_params != LQGParams()
