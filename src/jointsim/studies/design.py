@@ -439,9 +439,10 @@ def cmd_design(args: argparse.Namespace) -> int:
                                          searched, say, profiles, name, args.objective,
                                          args.statistic)
     engine = problem.scenarios["scenario"].run.engine
-    kept = [key for key in SEARCHED if key not in searched and hasattr(start, key)]
+    kept = [f"{key} {'unset' if getattr(start, key) is None else getattr(start, key)}"
+            for key in SEARCHED if key not in searched and hasattr(start, key)]
     say(f"  {len(problem.cases)} cases per design on the {engine} engine; searching "
-        f"{', '.join(searched)}" + (f" ({', '.join(kept)}: 0, kept)" if kept else ""))
+        f"{', '.join(searched)}" + (f" (kept as they are: {', '.join(kept)})" if kept else ""))
     _, history = design(problem, start, args.evaluations, say)
     every = problem.cases + [DesignCase("scenario", probe.run.seed, corner_label(c))
                              for c in CORNERS]
