@@ -16,6 +16,7 @@ from jointsim.io.scenario import build_bench, load_scenario
 
 SHORT = ["joint.rundown_turns=0.5", "tool.ramp_up_s=0.02", "tool.pause_s=0.01",
          "tool.second_ramp_s=0.02", "tool.final_hold_s=0.01"]
+EXACT = 'run.engine="exact"'
 
 
 def _trace(bench, scenario):
@@ -82,12 +83,17 @@ def test_a_stored_design_holds_compiled_functions_by_name_not_as_numba_pickles(t
 def test_a_design_does_not_depend_on_the_processs_blas_threads(tmp_path):
     """The CLI runs one BLAS thread, a Python session the machine's: the full-chain design, whose
     badly conditioned Riccati equations amplify OpenBLAS's thread-dependent rounding (1.8e-8
-    relative in its jump filter before the fix), must come out bit-identical in both."""
+    relative in its jump filter before the fix), must come out bit-identical in both, and so
+    must a run of it."""
     code = ("import hashlib, numpy as np\n"
+            "from jointsim.io.runs import run_bench\n"
             "from jointsim.io.scenario import build_bench, load_scenario\n"
-            "scenario = load_scenario('models/scenarios/three_mass_two_stage_hard.toml')\n"
+            "scenario = load_scenario('models/scenarios/three_mass_two_stage_hard.toml', "
+            + repr([*SHORT, EXACT]) + ")\n"
             "bench = build_bench(scenario)\n"
-            "print(hashlib.sha256(bench.controller.kernel_params.tobytes()).hexdigest())")
+            "torque = run_bench(scenario, bench).trace.fine['spring_torque_Nm']\n"
+            "print(hashlib.sha256(bench.controller.kernel_params.tobytes()).hexdigest(),\n"
+            "      hashlib.sha256(torque.tobytes()).hexdigest())")
     digests = []
     for threads in ("1", "2"):
         env = {**os.environ, "JOINTSIM_CACHE_DIR": "off", "OPENBLAS_NUM_THREADS": threads,
