@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +19,13 @@ from jointsim.io.scenario import build_bench, load_scenario
 from jointsim.joints.laws import ideal_torque
 from jointsim.physics.drivetrain import tendon_coefficients
 from jointsim.physics.sensors import SensorModel
-from jointsim.studies.bound import Alternative, TrackingProblem, bench_bound, solve_tracking
+from jointsim.studies.bound import (
+    Alternative,
+    TrackingProblem,
+    bench_bound,
+    figure_end_s,
+    solve_tracking,
+)
 
 
 def kinked_ramp_bound(a: float, b: float, v_max: float, rho: float, lead: float,
@@ -530,3 +537,18 @@ def test_the_reported_window_figure_is_the_whole_windows_on_the_default_bench():
     assert B.figure_end_s(b) < b.profile.segment("final stop").end_s
     assert reported <= whole + 1e-9
     assert reported == pytest.approx(whole, rel=1e-6)
+
+
+def test_an_unknown_tool_figure_does_not_depend_on_how_long_before_its_jumps_it_starts():
+    """Every motion starts in the real one's exact tracking, which is right only where the
+    tools have moved alike: the stiffest scenario's slow-down begins at the window's start, so
+    its motions with that jump moved earlier need the window to start before them. Started
+    there or 5 ms sooner (constant speed, where exact tracking costs nothing) the figure is the
+    same; before the window made room for them it was 1.615 Nm at 20 ms (0.202 at 25)."""
+    path = Path(__file__).parents[1] / "models" / "scenarios" / "two_stage_stiffest.toml"
+    bench = build_bench(load_scenario(path))
+    end_s = figure_end_s(bench)
+    at_snug_lead, sooner = (bench_bound(bench, "unknown_tool", lead, end_s).solution.max_error
+                            for lead in (0.02, 0.025))
+    assert at_snug_lead == pytest.approx(sooner, abs=1e-6)
+    assert at_snug_lead < 0.5

@@ -438,6 +438,13 @@ class _Window:
         return replace(self, k1=min(self.k1, last * self.substeps))
 
 
+def _start_s(bench: Bench, lead_s: float) -> float:
+    """The window's start (s): the last control instant at or before lead_s before snug."""
+    period = bench.run.timestep_s * bench.run.substeps()
+    snug = bench.profile.segment("snug slowdown").end_s
+    return int(np.floor((snug - lead_s) / period + 1e-9)) * period
+
+
 def _window(bench: Bench, lead_s: float, end_s: float, voltage_limit_V: float | None
             ) -> _Window:
     """The window from `lead_s` before snug (rounded down to a control instant, where the
@@ -447,7 +454,7 @@ def _window(bench: Bench, lead_s: float, end_s: float, voltage_limit_V: float | 
     period = h * s
     v_max = train.parameters().voltage_limit_V if voltage_limit_V is None else voltage_limit_V
     snug = profile.segment("snug slowdown").end_s
-    first = int(np.floor((snug - lead_s) / period + 1e-9))
+    first = round(_start_s(bench, lead_s) / period)
     last = int(np.ceil(end_s / period - 1e-9))
     if first < 0:
         raise ScenarioError(f"bound: the lead {lead_s:g} s reaches before the start of the run "
@@ -523,8 +530,9 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
     end_s = profile.segment("final stop").end_s if end_s is None else end_s
     if figure == "unknown_tool":
         longer = min(end_s + LATER_BY_S + TAIL_S, profile.duration_s)
-        return unknown_tool_bound(_window(bench, lead_s, longer, voltage_limit_V), end_s,
-                                  detection_sigma)
+        window = _window(bench, _unknown_tool_lead(bench, lead_s, end_s), longer,
+                         voltage_limit_V)
+        return unknown_tool_bound(window, end_s, detection_sigma, _start_s(bench, lead_s))
     window = _window(bench, lead_s, end_s, voltage_limit_V)
     forcing, offset, angle = window.reference(profile)
     if figure == "window":
@@ -537,6 +545,22 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
                        np.ones(len(angle), bool), profile.segment("snug slowdown").end_s)
         return _solve(window, figure, forcing, offset, [alternative])
     raise ValueError(f"unknown figure {figure!r}; choose among {', '.join(FIGURES)}")
+
+
+def _unknown_tool_lead(bench: Bench, lead_s: float, end_s: float) -> float:
+    """The unknown-tool LPs' lead before snug (s): lead_s, or more where a jump comes so soon
+    after the window's start that a motion with that jump moved earlier (SHIFTS_S) would have
+    it before the start. Every motion starts in the real one's exact tracking, which holds
+    only where their tools have moved alike so far (the stiffest scenario's slow-down begins
+    at its window's start: without this its figure was 1.615 Nm, above what lqg reaches)."""
+    profile = bench.profile
+    snug = profile.segment("snug slowdown").end_s
+    period = bench.run.timestep_s * bench.run.substeps()
+    jumps = tool_jumps(profile, _start_s(bench, lead_s), end_s)
+    if not jumps:
+        return lead_s
+    earliest = min(jump.time_s for _, jump in jumps) - max(SHIFTS_S) - 2 * period
+    return max(lead_s, snug - earliest)
 
 
 @dataclass(frozen=True)
@@ -622,8 +646,8 @@ def told_apart_at(window: _Window, first: tuple[np.ndarray, np.ndarray],
     return float("inf")
 
 
-def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_SIGMA
-                       ) -> BenchBound:
+def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_SIGMA,
+                       from_s: float | None = None) -> BenchBound:
     """The unknown-tool figure: for every jump of the tool's acceleration in the window, the
     LP with the same motion with that jump moved (`jump_shifts`): each alternative shares the
     voltages computed until the sensors tell it from the real motion, and its error counts
@@ -636,11 +660,14 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
     worst jump's; `jumps` of the result lists every jump and when it is told from the same jump
     LATER_BY_S later. A jump more than JUMP_LEAD_S after the window's start has its LP start
     JUMP_LEAD_S before the earliest alternative's, in a free state (a relaxation), so that a
-    long first stage (the soft joint's) does not make the LPs long."""
+    long first stage (the soft joint's) does not make the LPs long. from_s: the first instant
+    whose jumps count (default: the window's start; a window that starts earlier only gives
+    the jumps' motions room)."""
     profile = window.bench.profile
     worst, jumps = None, []
     reference = window.reference(profile)
-    for index, jump in tool_jumps(profile, window.k0 * window.bench.run.timestep_s, end_s):
+    start_s = window.k0 * window.bench.run.timestep_s
+    for index, jump in tool_jumps(profile, start_s if from_s is None else from_s, end_s):
         found = jump_bound(window, index, jump, sigmas, reference)
         jumps.append(found.jump)
         if worst is None or found.bound.solution.max_error > worst.solution.max_error:
