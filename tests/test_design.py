@@ -359,3 +359,13 @@ def test_the_shipped_three_mass_design_drives_the_fast_profile_without_a_limit_c
     metrics = run_bench(scenario, build_bench(scenario)).metrics
     assert metrics["status"] == "completed", metrics["message"]
     assert metrics["voltage_saturation_fraction"] < 0.2
+
+
+def test_the_shipped_stiffest_design_meets_r0_and_r1_on_seeds_it_never_saw():
+    """The stiffest joint's scenario, lqg designed for it on seeds 0-29: R0 and R1 (0.5 Nm)
+    on other seeds (the default weights reach 0.6-0.75 Nm there)."""
+    path = MODELS / "scenarios" / "two_stage_stiffest.toml"
+    for seed in (2000, 2001, 2002):
+        scenario = load_scenario(path, [f"run.seed={seed}", 'run.engine="exact"'])
+        metrics = run_bench(scenario, build_bench(scenario)).metrics
+        assert metrics["R0_pass"] and metrics["R1_pass"], seed
