@@ -260,7 +260,7 @@ def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_pat
         check["max_torque_error_after_snug_Nm"], rel=1e-9)
 
 
-@pytest.mark.parametrize("name", ["direct_drive", "three_mass"])
+@pytest.mark.parametrize("name", ["direct_drive", "three_mass", "stiff_shaft"])
 def test_shipped_designed_scenarios_run_every_seed_they_were_designed_for(name):
     """The scenarios with lqg designed for a drivetrain load it by its relative path, run the
     designed weights (not the defaults) and complete in design seeds 0, 1 and 8, within R2 and
