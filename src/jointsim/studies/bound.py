@@ -646,8 +646,8 @@ def told_apart_at(window: _Window, first: tuple[np.ndarray, np.ndarray],
     return float("inf")
 
 
-def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_SIGMA,
-                       from_s: float | None = None) -> BenchBound:
+def unknown_tool_bound(window: _Window, end_s: float, sigmas: float, from_s: float
+                       ) -> BenchBound:
     """The unknown-tool figure: for every jump of the tool's acceleration in the window, the
     LP with the same motion with that jump moved (`jump_shifts`): each alternative shares the
     voltages computed until the sensors tell it from the real motion, and its error counts
@@ -661,13 +661,12 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float = DETECTION_
     LATER_BY_S later. A jump more than JUMP_LEAD_S after the window's start has its LP start
     JUMP_LEAD_S before the earliest alternative's, in a free state (a relaxation), so that a
     long first stage (the soft joint's) does not make the LPs long. from_s: the first instant
-    whose jumps count (default: the window's start; a window that starts earlier only gives
-    the jumps' motions room)."""
+    whose jumps count (the window may start earlier, to give the jumps' motions room:
+    `_unknown_tool_lead`)."""
     profile = window.bench.profile
     worst, jumps = None, []
     reference = window.reference(profile)
-    start_s = window.k0 * window.bench.run.timestep_s
-    for index, jump in tool_jumps(profile, start_s if from_s is None else from_s, end_s):
+    for index, jump in tool_jumps(profile, from_s, end_s):
         found = jump_bound(window, index, jump, sigmas, reference)
         jumps.append(found.jump)
         if worst is None or found.bound.solution.max_error > worst.solution.max_error:

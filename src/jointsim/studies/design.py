@@ -450,8 +450,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     start_rows = evaluate(problem, start, every)
     best, best_rows = finalists(problem, start, start_rows, history, every, FINALISTS)
     say(f"  the {FINALISTS} best designs on every case (all 16 corners): the winner's "
-        f"{args.statistic} {figure(best_rows, args.statistic):.4f} Nm, the start's "
-        f"{figure(start_rows, args.statistic):.4f} Nm")
+        f"{problem.statistic} {figure(best_rows, problem.statistic):.4f} Nm, the start's "
+        f"{figure(start_rows, problem.statistic):.4f} Nm")
     mujoco = replace(problem.scenarios["scenario"],
                      run=replace(problem.scenarios["scenario"].run, engine="mujoco"))
     check = run_bench(mujoco, replace(build_bench(mujoco), controller=build_controller(
