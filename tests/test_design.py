@@ -56,6 +56,43 @@ def test_the_chain_is_the_bench_mujoco_linearises(path):
                                             "test_joint"))
 
 
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_the_accelerating_shape_is_the_one_the_chain_keeps(path):
+    """Started in `accelerating_twist_per_rad_s2`'s shape behind a tool accelerating at a
+    constant rate, driven by the torque that accelerates the whole chain, the chain (its own
+    equations integrated by solve_ivp, damping off: it is the shape of inertia alone) keeps
+    the spring torque at zero, and the transducer reads `transducer_inertia_kgm2` x a: the
+    flange's J_f a on three_mass (its MJCF's flange inertia), nothing where the transducer is
+    the spring."""
+    from scipy.integrate import solve_ivp
+
+    chain = BenchChain.from_drivetrain(load_drivetrain(path))
+    full = chain.model(chain.nominal)
+    n, accel = full.joints, -4189.0
+    K, M = full.stiffness_Nm_per_rad, full.inertia_kgm2
+    rigid = np.linalg.solve(K[:n, :n], -K[:n, n])
+    motor_Nm = accel * float(M @ rigid**2) / rigid[0]  # power balance of the rigid motion
+    start = full.accelerating_twist_per_rad_s2() * accel
+
+    def rhs(t, z):
+        tool = np.array([0.5 * accel * t * t])
+        q = np.concatenate([z[:n], tool])
+        force = -K[:n] @ q
+        force[0] += motor_Nm
+        return np.concatenate([z[n:], force / M])
+
+    times = np.linspace(0.0, 5e-3, 51)
+    sol = solve_ivp(rhs, (0.0, times[-1]), np.concatenate([start, np.zeros(n)]),
+                    t_eval=times, rtol=1e-11, atol=1e-14, method="DOP853")
+    q = np.vstack([sol.y[:n], 0.5 * accel * times**2])
+    spring = full.spring_row_Nm_per_rad @ q
+    transducer = full.transducer_row_Nm_per_rad @ q
+    assert np.abs(spring).max() <= 1e-6
+    expected = 3.0e-4 if path.stem == "three_mass" else 0.0
+    assert full.transducer_inertia_kgm2() == pytest.approx(expected, abs=1e-12)
+    assert np.abs(transducer - expected * accel).max() <= 1e-6
+
+
 def _closed_loop_radius(controller, train, tool_angle_rad: float) -> float:
     """Spectral radius of one control period of (MuJoCo's linear bench, tool held at
     tool_angle_rad, ZOH + the delay, the controller's own update differenced)."""

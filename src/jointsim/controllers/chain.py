@@ -136,6 +136,28 @@ class ChainModel:
         deflection = np.linalg.solve(self.stiffness_Nm_per_rad[:n, :n], unit)
         return deflection / float(self.spring_row_Nm_per_rad[:n] @ deflection)
 
+    def accelerating_twist_per_rad_s2(self) -> np.ndarray:
+        """h: each bench joint's angle minus the tool's (rad) per rad/s^2 of the tool's
+        acceleration, with the spring torque zero and the whole chain moving as one (its rigid
+        mode) at that acceleration: the twist the chain's own masses need between the motor
+        and the spring."""
+        n = self.joints
+        K = self.stiffness_Nm_per_rad
+        rigid = np.linalg.solve(K[:n, :n], -K[:n, n])  # the bench's motion per rad of the tool
+        system = np.zeros((n + 1, n + 1))
+        system[:n, :n] = K[:n, :n]
+        system[0, n] = -1.0  # the motor's torque, on the rotor
+        system[n, :n] = self.spring_row_Nm_per_rad[:n]
+        rhs = np.concatenate([-self.inertia_kgm2 * rigid, [0.0]])
+        return np.linalg.solve(system, rhs)[:n]
+
+    def transducer_inertia_kgm2(self) -> float:
+        """What the transducer reads beyond the spring torque per rad/s^2 of the tool's
+        acceleration (kg m^2): the inertia of the masses between it and the spring; 0 where
+        the transducer is the spring."""
+        return float(self.transducer_row_Nm_per_rad[:self.joints]
+                     @ self.accelerating_twist_per_rad_s2())
+
     def held_tool(self) -> tuple[np.ndarray, np.ndarray]:
         """(A, B) of the bench with the tool held at 0, x = [i, q_rotor, w_rotor, q_others...,
         w_others...] (the estimator's bench layout), input v."""

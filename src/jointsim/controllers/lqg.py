@@ -16,7 +16,11 @@ another tendon than the spring; `chain.BenchChain.two_mass`), the gain and the e
 designed on the full chain (`chain_lq_problem`, `observer.chain_bench_model`): every mass, its
 tendons' stiffness and damping, the transducer where it is; the feedforward keeps the lumped
 inertia and the rotor-to-tool stiffness. One kernel runs both: the other joints are extra states
-after the seven of the two-mass estimate.
+after the seven of the two-mass estimate. The feedback's zero is the shape the chain takes behind
+the accelerating tool (`ChainModel.accelerating_twist_per_rad_s2`: the tendons before a mass carry
+its inertia torque), and the integral compares the transducer with what it then reads: the spring
+torque plus the inertia torque of the masses between it and the spring (three_mass: the flange's
+J_f a, 1.26 Nm through the default slow-down).
 
 The feedforward's tool acceleration has a Kalman filter of its own: the same model with a
 much larger tool jerk density (`feedforward_jerk_psd`), fed the same measurements and voltage.
@@ -348,28 +352,30 @@ def preview_gains(problem: LQProblem, weight_torque_Nm: float, steps: int) -> np
 # Kernel parameters: [k_0 (the rotor-to-tool stiffness: k_s on a two-mass bench), J_s,
 # period s, delay samples, J, b, K, R, L, v_max, error limit Nm, n_x (estimator states),
 # n_o (bench joints other than the rotor), 1 if the feedforward has its own filter else 0,
+# the transducer's inertia kg m^2 (`ChainModel.transducer_inertia_kgm2`; 0 on a two-mass bench),
 # LQ gain (5 + 2 n_o), Kalman filter form (n_x states, 3 outputs), the feedforward's filter
 # form (the same size), smoothed law form, schedule form, the other joints' static shape (n_o),
-# their rest offsets (n_o), the jump detector's block (`jumps.jump_block`; [0]: none), the
-# preview block (`previewed`; [0]: none), the voltage-limited law's block
-# (`constrained.constrained_block`; [0]: none)];
+# their rest offsets (n_o), the accelerating shape (1 + n_o, rotor first;
+# `ChainModel.accelerating_twist_per_rad_s2`; [0] on a two-mass bench), the jump detector's
+# block (`jumps.jump_block`; [0]: none), the preview block (`previewed`; [0]: none), the
+# voltage-limited law's block (`constrained.constrained_block`; [0]: none)];
 # state: [estimate (n_x), torque integral, feedback voltage, command in the drive, started,
 # the feedforward filter's estimate (n_x), the jump detector's memory].
-_STATES, _OTHERS, _SEPARATE, _GAIN = 11, 12, 13, 14
+_STATES, _OTHERS, _SEPARATE, _TRANSDUCER_INERTIA, _GAIN = 11, 12, 13, 14, 15
 TOOL_ACCEL = 5  # BENCH_STATES' tool acceleration
 
 
 @jit()
 def _layout(n_x: int, n_o: int) -> tuple[int, int, int, int, int, int, int]:
     """(filter, feedforward filter, smoothed law, schedule, shape, offsets, end) offsets in the
-    kernel parameters."""
+    kernel parameters (the accelerating shape is the last 1 + n_o before end)."""
     filter_at = _GAIN + 5 + 2 * n_o
     feedforward_at = filter_at + n_x * n_x + n_x + 6 * n_x  # kalman_form_size(n_x, 3)
     smooth_at = feedforward_at + (feedforward_at - filter_at)
     schedule_at = smooth_at + SMOOTH_SIZE
     shape_at = schedule_at + SCHEDULE_SIZE
     return (filter_at, feedforward_at, smooth_at, schedule_at, shape_at, shape_at + n_o,
-            shape_at + 2 * n_o)
+            shape_at + 3 * n_o + 1)
 
 
 @jit()
@@ -425,7 +431,8 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     separate = params[_SEPARATE] != 0.0
     smooth = params[smooth_at:schedule_at]
     schedule = params[schedule_at:shape_at]
-    shape, offsets = params[shape_at:offsets_at], params[offsets_at:end]
+    shape, offsets = params[shape_at:offsets_at], params[offsets_at:offsets_at + n_o]
+    accelerating = params[offsets_at + n_o:end]
     integral, held, started = n_x, n_x + 2, n_x + 3
     preview_at = end + jump_block_size(params[end], n_x)
     jumps, jump_params = params[end] > 0.0, params[end:preview_at]
@@ -472,7 +479,7 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     i_ff, di_ff = feedforward_current(J, b, K, torque_r, rate_r, speed_r, accel_r, jerk_r)
     i_ff -= ahead[6] / K
     v_ff = R * i_ff + K * speed_r + L * di_ff
-    twist_error = ahead[1] - ahead[3] - torque_r / k_s
+    twist_error = ahead[1] - ahead[3] - torque_r / k_s - accelerating[0] * accel_ff
     twist_limit = params[10] / k_s
     errors = np.array([ahead[0] - i_ff, ahead[2] - speed_r, clamp(twist_error, twist_limit),
                        state[integral]])
@@ -480,7 +487,8 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     law_state = np.empty(gain.size)  # the LQ state in the gain's order
     law_state[:4], law_state[4] = errors, state[integral + 1]
     for j in range(n_o):
-        angle_off = (ahead[7 + j] - ahead[3]) - shape[j] * (ahead[1] - ahead[3])
+        angle_off = ((ahead[7 + j] - ahead[3]) - shape[j] * (ahead[1] - ahead[3])
+                     - (accelerating[1 + j] - shape[j] * accelerating[0]) * accel_ff)
         speed_off = (ahead[7 + n_o + j] - ahead[4]) - shape[j] * (ahead[2] - ahead[4])
         feedback -= gain[5 + j] * angle_off + gain[5 + n_o + j] * speed_off
         law_state[5 + j], law_state[5 + n_o + j] = angle_off, speed_off
@@ -498,7 +506,8 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
     command = clamp(unclamped, limit)
     # What the feedback really delivered (anti-windup of its own memory).
     state[integral + 1] = command - v_ff
-    torque_error = torque - torque_now
+    # The transducer also reads the torque that accelerates the masses between it and the spring.
+    torque_error = torque - (torque_now + params[_TRANSDUCER_INERTIA] * tool_accel)
     # Integrate only while neither the voltage nor the error the law sees is clamped.
     if abs(unclamped) < limit and abs(twist_error) < twist_limit:
         state[integral] += torque_error * period
@@ -547,11 +556,15 @@ class LQGController(KernelController):
             full = chain.model(context.plant)
             twist = full.static_twist_per_Nm()
             stiffness = 1.0 / twist[0]
+            transducer_inertia = full.transducer_inertia_kgm2()
+            accelerating = full.accelerating_twist_per_rad_s2()
             shape, offsets = twist[1:] / twist[0], twist[0] - twist[1:]
             bench = partial(chain_bench_model, full)
             problem = chain_lq_problem(full, p, context.period_s)
         else:
             stiffness, shape, offsets = plant.spring_Nm_per_rad, np.zeros(0), np.zeros(0)
+            transducer_inertia = 0.0
+            accelerating = np.zeros(1)
             bench = partial(bench_model, plant)
             problem = lq_problem(plant, p, context.period_s)
         models = [bench(jerk, *noise, decay) for jerk, decay in tool_models]
@@ -564,8 +577,9 @@ class LQGController(KernelController):
             [stiffness, context.screw_inertia_kgm2, context.period_s,
              context.delay_samples, plant.inertia_kgm2, plant.damping_Nms_per_rad,
              plant.torque_constant_Nm_per_A, plant.resistance_ohm, plant.inductance_H,
-             plant.voltage_limit_V, p.error_limit_Nm, n_x, len(shape), float(separate)],
-            problem.gain(), forms[0], forms[-1], law.form, schedule, shape, offsets,
+             plant.voltage_limit_V, p.error_limit_Nm, n_x, len(shape), float(separate),
+             transducer_inertia],
+            problem.gain(), forms[0], forms[-1], law.form, schedule, shape, offsets, accelerating,
             detector, self.preview_block(problem), self.constrained_block(problem)])
         memory = jump_memory_size(n_x, int(detector[0]))
         self.set_kernel(ControllerKernel(lqg_update, kernel_params,
