@@ -353,10 +353,27 @@ def test_design_starts_from_a_scenarios_section(tmp_path, capsys):
     check = held["designed"]["scenario"]
     assert check["runs"] == 3 and check["R1_pass"] == sum(m["R1_pass"] for m in runs)
     assert check["worst_R1_Nm"] == max(m["max_torque_error_after_snug_Nm"] for m in runs)
+    # the search's figure (objective both, statistic worst) over every held-out run
+    fast = [run_bench(s, build_bench(s)).metrics for s in
+            (load_scenario(out / "scenario.toml", [*design.PROFILES["fast"],
+                                                   f"run.seed={held['first_seed'] + k}",
+                                                   'run.engine="exact"']) for k in range(3))]
+    assert held["figure_designed_Nm"] == max(
+        max(m["max_torque_error_before_snug_Nm"], m["max_torque_error_after_snug_Nm"])
+        for m in runs + fast)
+    assert held["designed_better"] is False  # one evaluation: the start is the design
     assert "held-out check, noise seeds 1000-1002" in capsys.readouterr().out
     assert report["drivetrain"].endswith("test_joint.xml")
     assert cli.main(["design", str(tmp_path / "start.csv"), "--out", str(tmp_path / "e")]) == 2
     assert "a drivetrain MJCF (.xml) or a scenario (.toml)" in capsys.readouterr().err
+
+
+def test_the_report_warns_of_a_design_no_better_than_its_start_on_held_out_seeds():
+    start = design.HeldOut({}, 0.80)
+    assert "warning" not in design.held_out_verdict(start, design.HeldOut({}, 0.70), "tail")
+    line = design.held_out_verdict(start, design.HeldOut({}, 0.85), "tail")
+    assert "warning" in line and "no better than its start" in line
+    assert "tail 0.8500 Nm against the start's 0.8000" in line
 
 
 def test_the_shipped_10khz_scenario_meets_r0_more_often_than_the_20khz_detector_settings():

@@ -301,10 +301,18 @@ def finalists(problem: Problem, start: LQGParams, start_rows: list[dict[str, Any
     return best, best_rows
 
 
-def held_out(problem: Problem, params: LQGParams, count: int) -> dict[str, dict[str, Any]]:
-    """Per profile, `params` on `count` noise seeds the search never saw (HELD_OUT_SEED on):
-    how many runs meet R0 and R1 and the worst errors (Nm), so that a design fitted to the
-    noise of its few seeds shows it."""
+@dataclass(frozen=True)
+class HeldOut:
+    """Weights on noise seeds the search never saw: per profile, how many runs meet R0 and R1
+    and the worst errors (Nm); figure_Nm, the search's figure (its statistic) over them all."""
+
+    profiles: dict[str, dict[str, Any]]
+    figure_Nm: float
+
+
+def held_out(problem: Problem, params: LQGParams, count: int) -> HeldOut:
+    """`params` on `count` noise seeds per profile that the search never saw (HELD_OUT_SEED
+    on), so that a design fitted to the noise of its few seeds shows it."""
     cases = [DesignCase(profile, HELD_OUT_SEED + k) for profile in problem.scenarios
              for k in range(count)]
     rows = evaluate(problem, params, cases)
@@ -316,19 +324,41 @@ def held_out(problem: Problem, params: LQGParams, count: int) -> dict[str, dict[
                             "R1_pass": sum(row["R1_pass"] for row in mine),
                             "worst_R0_Nm": max(row["R0_Nm"] for row in mine),
                             "worst_R1_Nm": max(row["R1_Nm"] for row in mine)}
-    return summary
+    return HeldOut(summary, figure(rows, problem.statistic))
 
 
-def _held_out_lines(checks: dict[str, dict[str, dict[str, Any]]], count: int) -> list[str]:
+def held_out_verdict(start: HeldOut, designed: HeldOut, statistic: str) -> str:
+    """The report's line on whether the design beats its start where the search never
+    looked; a design that does not fits the noise of the searched seeds."""
+    figures = f"{statistic} {designed.figure_Nm:.4f} Nm against the start's {start.figure_Nm:.4f}"
+    if designed.figure_Nm < start.figure_Nm:
+        return f"  on those seeds the design is better than its start: {figures}"
+    return (f"  warning: on those seeds the design is no better than its start ({figures}): it "
+            f"fits the noise of the searched seeds; search on more of them (--seeds) or keep "
+            f"the start")
+
+
+def _held_out_lines(checks: dict[str, HeldOut], count: int) -> list[str]:
     """The held-out check's report: a line per weights and profile."""
     lines = [f"  held-out check, noise seeds {HELD_OUT_SEED}-{HELD_OUT_SEED + count - 1} (not "
              f"searched): runs meeting R0 / R1, worst R0 / R1 Nm"]
-    for title, summary in checks.items():
-        for profile, s in summary.items():
+    for title, check in checks.items():
+        for profile, s in check.profiles.items():
             lines.append(f"    {title:9s} {profile:13s} R0 {s['R0_pass']:3d}/{s['runs']:<3d} "
                          f"R1 {s['R1_pass']:3d}/{s['runs']:<3d} worst {s['worst_R0_Nm']:.4f} / "
                          f"{s['worst_R1_Nm']:.4f}")
     return lines
+
+
+def _held_out_report(checks: dict[str, HeldOut], count: int) -> dict[str, Any]:
+    """design.json's held-out check: per profile and weights, and both figures."""
+    report: dict[str, Any] = {"first_seed": HELD_OUT_SEED, "seeds": count}
+    for title, check in checks.items():
+        report[title] = check.profiles
+        report[f"figure_{title}_Nm"] = check.figure_Nm
+    if checks:
+        report["designed_better"] = checks["designed"].figure_Nm < checks["starting"].figure_Nm
+    return report
 
 
 def _engine_for(path: Path) -> str:
@@ -471,6 +501,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     if checks:
         for line in _held_out_lines(checks, args.check_seeds):
             say(line)
+        if best != start:
+            say(held_out_verdict(checks["starting"], checks["designed"], problem.statistic))
     say(f"  MuJoCo check (scenario's profile, seed {probe.run.seed}): R0 "
         f"{check['max_torque_error_before_snug_Nm']:.4f} Nm, R1 "
         f"{check['max_torque_error_after_snug_Nm']:.4f} Nm, {check['status']}")
@@ -492,8 +524,7 @@ def cmd_design(args: argparse.Namespace) -> int:
               "start": to_mapping(start), "designed": to_mapping(best),
               "corners_with_start": corner_rows, "start_rows": start_rows,
               "designed_rows": best_rows, "worst_start_Nm": worst(start_rows),
-              "held_out": {"first_seed": HELD_OUT_SEED, "seeds": args.check_seeds,
-                           **checks},
+              "held_out": _held_out_report(checks, args.check_seeds),
               "worst_designed_Nm": worst(best_rows), "history": history,
               "mujoco_check": {k: check[k] for k in ("status", "max_torque_error_before_snug_Nm",
                                                      "max_torque_error_after_snug_Nm")},
