@@ -64,3 +64,27 @@ def test_r0_fails_on_an_incomplete_run_and_needs_samples_before_snug():
     trace, profile = _trace(np.zeros_like(late), late)
     m = compute_metrics(trace, profile, T_FINAL, 750.0, 300.0)
     assert math.isnan(m["max_torque_error_before_snug_Nm"]) and m["R0_pass"] is False
+
+
+def _first_peak_time(t: np.ndarray, error: np.ndarray, inside) -> float:
+    """By hand: the first instant where |error| is largest among the samples `inside` admits."""
+    best, when = -1.0, math.nan
+    for time_s, e in zip(t, error, strict=True):
+        if inside(time_s) and abs(e) > best:
+            best, when = abs(e), time_s
+    return when
+
+
+def test_the_worst_errors_are_placed_where_a_plain_loop_finds_them():
+    t = np.arange(10001) * 1e-4
+    error = 0.05 * np.random.default_rng(5).standard_normal(t.size)
+    error[(t > 0.1) & (t < 0.102)] = -0.45
+    error[(t >= 0.55) & (t < 0.56)] = 1.5        # the first stage: after snug, the tool turns
+    trace, profile = _trace(error, t)
+    m = compute_metrics(trace, profile, T_FINAL, 750.0, 300.0)
+    assert m["snug_s"] == pytest.approx(SNUG_S)
+    before = _first_peak_time(t, error, lambda s: s < SNUG_S)
+    after = _first_peak_time(t, error, lambda s: SNUG_S <= s < 0.6)
+    assert 0.1 < before < 0.1002 and 0.55 <= after < 0.5502
+    assert m["max_torque_error_before_snug_at_s"] == before
+    assert m["max_torque_error_after_snug_at_s"] == after

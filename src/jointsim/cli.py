@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import math
 import os
 import signal
 import sys
@@ -387,6 +388,14 @@ def _verdict(ok: bool) -> str:
     return "pass" if ok else "FAIL"
 
 
+def _peak_at(metrics: dict, side: str) -> str:
+    """Where the worst error of one side of snug is, in s and in ms from snug ('' if none)."""
+    t = metrics.get(f"max_torque_error_{side}_snug_at_s", float("nan"))
+    if not math.isfinite(t):
+        return ""
+    return f"  at {t:.4f} s ({1e3 * (t - metrics['snug_s']):+.2f} ms from snug)"
+
+
 def summary(result: RunResult) -> str:
     """The short terminal summary of a run; an unfinished run's verdicts are 'not evaluated'."""
     from jointsim.io.scenario import joint_label, run_label
@@ -408,9 +417,10 @@ def summary(result: RunResult) -> str:
         f"{s.run.control_rate_Hz / 1e3:g} kHz, delay {s.run.delay_samples} sample)",
         *_tool_lines(m),
         f"  max |T_m - T_ideal| before snug {m['max_torque_error_before_snug_Nm']:8.3f} Nm "
-        f"({100 * m['max_torque_error_before_snug_Nm'] / final:.2f} % of T_final)   {r0}",
+        f"({100 * m['max_torque_error_before_snug_Nm'] / final:.2f} % of T_final)   {r0}"
+        f"{_peak_at(m, 'before')}",
         f"  max |T_m - T_ideal| after snug  {m['max_torque_error_after_snug_Nm']:8.3f} Nm "
-        f"({m['max_torque_error_pct']:.2f} % of T_final)   {r1}",
+        f"({m['max_torque_error_pct']:.2f} % of T_final)   {r1}{_peak_at(m, 'after')}",
         f"  rms error after snug            {m['rms_torque_error_after_snug_Nm']:8.3f} Nm",
         f"  standstill angle error          {m['standstill_max_angle_error_deg']:8.3f} deg"
         f"                    {r2}",
