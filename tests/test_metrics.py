@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from jointsim.results.metrics import compute_metrics
+from jointsim.results.metrics import compute_metrics, worst_error_from_snug_ms
 from jointsim.results.trace import Trace
 from jointsim.tools.profile import SpeedProfile
 
@@ -88,3 +88,5 @@ def test_the_worst_errors_are_placed_where_a_plain_loop_finds_them():
     assert 0.1 < before < 0.1002 and 0.55 <= after < 0.5502
     assert m["max_torque_error_before_snug_at_s"] == before
     assert m["max_torque_error_after_snug_at_s"] == after
+    assert worst_error_from_snug_ms(m, "before") == pytest.approx(1e3 * (before - SNUG_S))
+    assert math.isnan(worst_error_from_snug_ms({"max_torque_error_after_snug_Nm": 0.1}, "after"))

@@ -390,10 +390,12 @@ def _verdict(ok: bool) -> str:
 
 def _peak_at(metrics: dict, side: str) -> str:
     """Where the worst error of one side of snug is, in s and in ms from snug ('' if none)."""
-    t = metrics.get(f"max_torque_error_{side}_snug_at_s", float("nan"))
-    if not math.isfinite(t):
+    from jointsim.results.metrics import worst_error_from_snug_ms
+
+    ms = worst_error_from_snug_ms(metrics, side)
+    if not math.isfinite(ms):
         return ""
-    return f"  at {t:.4f} s ({1e3 * (t - metrics['snug_s']):+.2f} ms from snug)"
+    return f"  at {metrics[f'max_torque_error_{side}_snug_at_s']:.4f} s ({ms:+.2f} ms from snug)"
 
 
 def summary(result: RunResult) -> str:

@@ -13,6 +13,7 @@ shut-off instants, snug found, final torque and angle) join the metrics.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -67,6 +68,15 @@ def _max_abs(values: np.ndarray) -> float:
 def _peak_time_s(time_s: np.ndarray, values: np.ndarray) -> float:
     """When |values| is largest (s; the first such instant), nan where there are none."""
     return float(time_s[np.argmax(np.abs(values))]) if values.size else float("nan")
+
+
+def worst_error_from_snug_ms(metrics: dict[str, Any], side: str) -> float:
+    """When the worst error on one side of snug ('before' or 'after') is, in ms from snug (nan
+    where there is none, or in rows written before the metric existed)."""
+    at = metrics.get(f"max_torque_error_{side}_snug_at_s", math.nan)
+    snug = metrics.get("snug_s", math.nan)
+    return 1e3 * (at - snug) if isinstance(at, float | int) and isinstance(snug, float | int) \
+        else math.nan
 
 
 def compute_metrics(trace: Trace, profile: SpeedProfile | ToolWindows, final_target_Nm: float,

@@ -45,7 +45,12 @@ from jointsim.io.scenario import (
     with_choices,
 )
 from jointsim.joints.laws import CONSTANT
-from jointsim.results.metrics import R0_FRACTION, R1_FRACTION, R2_LIMIT_DEG
+from jointsim.results.metrics import (
+    R0_FRACTION,
+    R1_FRACTION,
+    R2_LIMIT_DEG,
+    worst_error_from_snug_ms,
+)
 from jointsim.storage import json_safe
 from jointsim.studies import sweep
 from jointsim.studies.sweep import (
@@ -274,6 +279,13 @@ def _fmt(value: float, spec: str) -> str:
     return format(value, spec)
 
 
+def _where(row: dict[str, Any]) -> str:
+    """Where the worst case's error after snug peaks, as ' at +x.xx ms' from snug ('' if
+    unknown)."""
+    ms = worst_error_from_snug_ms(row, "after")
+    return f" at {ms:+.2f} ms" if math.isfinite(ms) else ""
+
+
 def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> str:
     """The terminal table: the worst case of each group, like a results chapter."""
     head = (f"{'controller':<11}{'joint':<6}{'kHz':>5}{'dly':>4} {'condition':<12}{'runs':>5}"
@@ -282,7 +294,8 @@ def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> 
     lines = [f"Worst case per group; err<snug: the group's largest error before snug (R0 limit "
              f"{R0_FRACTION * final_target_Nm:.2f} Nm), the other errors after snug in Nm "
              f"(R1 limit {R1_FRACTION * final_target_Nm:.2f} Nm), standstill in deg (R2 limit "
-             f"{R2_LIMIT_DEG:g} deg); R0/R1/R2 = runs passing / runs.", head, "-" * len(head)]
+             f"{R2_LIMIT_DEG:g} deg); R0/R1/R2 = runs passing / runs; the worst case's error after "
+             f"snug peaks 'at' this long after snug.", head, "-" * len(head)]
     for s in summary:
         n = s["runs"]
         lines.append(
@@ -297,7 +310,8 @@ def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> 
             f"{_fmt(s['peak_current_A'], '8.1f')}"
             f"{s['R0_passes']:>4}/{n:<1}{s['R1_passes']:>4}/{n:<1}{s['R2_passes']:>4}/{n:<1}"
             f"{s['diverged_runs']:>5}"
-            f"  {s['case']}{'' if s['status'] == 'completed' else ' (' + s['status'] + ')'}")
+            f"  {s['case']}{'' if s['status'] == 'completed' else ' (' + s['status'] + ')'}"
+            f"{_where(s)}")
     return "\n".join(lines)
 
 
