@@ -195,6 +195,18 @@ def test_design_finds_the_optimum_a_brute_force_grid_finds():
     assert abs(np.log10(found.tool_jerk_psd / grid[best])) <= 0.5 + 1e-9
 
 
+def test_a_case_saturated_beyond_the_limit_scores_as_failed():
+    """--max-saturation: the same run scores its error while its voltage command is at the
+    limit in no more than that share of the samples, and as failed (plus its error) above."""
+    problem = replace(_jerk_problem(), objective="r1")
+    [row] = design.evaluate(problem, LQGParams())
+    assert 0.0 < row["saturation"] < 0.5 and row["score_Nm"] == row["R1_Nm"]
+    strict = replace(problem, max_saturation=0.5 * row["saturation"])
+    [limited] = design.evaluate(strict, LQGParams())
+    assert limited["score_Nm"] == pytest.approx(design.FAILED_SCORE_NM + row["R1_Nm"])
+    assert limited["R1_Nm"] == row["R1_Nm"]  # the run itself is the same
+
+
 def test_a_failed_run_scores_worse_the_earlier_it_stops():
     early = {"status": "diverged", "sim_time_s": 0.1, "max_torque_error_after_snug_Nm": 3.0,
              "max_torque_error_before_snug_Nm": 1.0}
@@ -214,7 +226,8 @@ def test_the_r1_objective_scores_after_snug_only():
 
 
 @pytest.mark.parametrize("option", [["--evaluations", "0"], ["--corners", "17"],
-                                    ["--seeds", "0"], ["--check-seeds", "-1"]])
+                                    ["--seeds", "0"], ["--check-seeds", "-1"],
+                                    ["--max-saturation", "0"], ["--max-saturation", "1.5"]])
 def test_design_refuses_bad_options(option, tmp_path, capsys):
     path = MODELS / "test_joint.xml"
     assert cli.main(["design", str(path), "--out", str(tmp_path / "d"), *option]) == 2

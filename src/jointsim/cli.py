@@ -319,6 +319,10 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
                         help="a design's figure over its cases: worst, the worst case's score; "
                              "tail, the mean of the worst tenth (fits the searched seeds' noise "
                              "less)")
+    design.add_argument("--max-saturation", type=float, default=1.0,
+                        help="the largest share of a run's samples whose voltage may be at the "
+                             "limit: a design above it in a case scores that case as failed "
+                             "(1: no limit)")
     design.add_argument("--check-seeds", type=int, default=10,
                         help="check the start and the winner on this many noise seeds the "
                              "search never saw, per profile (0: no check)")

@@ -134,6 +134,9 @@ class Problem:
     controller: str = "lqg"
     objective: str = "both"
     statistic: str = "worst"
+    max_saturation: float = 1.0
+    """The largest share of a run's samples whose voltage command may be at the limit; a run
+    above it scores as failed (`score`)."""
 
     def params(self, start: LQGParams, logs: np.ndarray) -> LQGParams:
         """The start with the searched values set from their logarithms (kept in range)."""
@@ -180,14 +183,19 @@ def run_case(problem: Problem, params: LQGParams, case: DesignCase,
     return metrics
 
 
-def score(metrics: dict[str, Any], duration_s: float, objective: str = "both") -> float:
+def score(metrics: dict[str, Any], duration_s: float, objective: str = "both",
+          max_saturation: float = 1.0) -> float:
     """The error (Nm) of a run the objective (OBJECTIVES) names; a run that did not complete
     scores FAILED_SCORE_NM plus as much again the earlier it stopped (so that the search can
-    tell a run that diverges at the end from one that diverges at once)."""
+    tell a run that diverges at the end from one that diverges at once), and one whose voltage
+    was at the limit in more than `max_saturation` of its samples FAILED_SCORE_NM plus its
+    error (a drive in saturation that often is too near the limit cycles it ends in)."""
     value = metrics["max_torque_error_after_snug_Nm"]
     if objective == "both":
         value = max(value, metrics["max_torque_error_before_snug_Nm"])
     if metrics["status"] == "completed" and math.isfinite(value):
+        if metrics.get("voltage_saturation_fraction", 0.0) > max_saturation:
+            return FAILED_SCORE_NM + float(value)
         return float(value)
     reached = metrics.get("sim_time_s", 0.0) / duration_s
     return FAILED_SCORE_NM * (2.0 - min(max(reached, 0.0), 1.0))
@@ -211,8 +219,9 @@ def evaluate(problem: Problem, params: LQGParams, cases: Sequence[DesignCase] | 
                      "R1_Nm": metrics["max_torque_error_after_snug_Nm"],
                      "R0_pass": metrics.get("R0_pass", False),
                      "R1_pass": metrics.get("R1_pass", False),
+                     "saturation": metrics.get("voltage_saturation_fraction", math.nan),
                      "score_Nm": score(metrics, problem.benches[case.profile].profile.duration_s,
-                                       problem.objective)})
+                                       problem.objective, problem.max_saturation)})
     return rows
 
 
@@ -385,8 +394,8 @@ def _drivable(source: Path, user: Sequence, profile: str, report: Callable[[str]
 def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
                   start: LQGParams, searched: Sequence[str],
                   report: Callable[[str], None], profiles: Sequence[str] = tuple(PROFILES),
-                  controller: str = "lqg", objective: str = "both", statistic: str = "worst"
-                  ) -> tuple[Problem, list[dict[str, Any]]]:
+                  controller: str = "lqg", objective: str = "both", statistic: str = "worst",
+                  max_saturation: float = 1.0) -> tuple[Problem, list[dict[str, Any]]]:
     """The problem, with the `corners` worst corners of the start kept (and their rows)."""
     probe = load_scenario(source, list(user))
     engine = _engine_for(probe.drivetrain)
@@ -398,7 +407,7 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
     cases = [DesignCase(profile, s) for profile in profiles for s in range(seeds)]
     everything = [DesignCase("scenario", seed, corner_label(c)) for c in CORNERS]
     problem = Problem(scenarios, benches, cases, tuple(searched), controller, objective,
-                      statistic)
+                      statistic, max_saturation)
     if corners == 0:
         return problem, []
     rows = evaluate(problem, start, everything)
@@ -410,11 +419,11 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
 
 
 def _table(rows: Sequence[dict[str, Any]], title: str, objective: str) -> list[str]:
-    lines = [f"  {title}", f"    {'case':58s} {'R0 Nm':>8s} {'R1 Nm':>8s}  status"]
+    lines = [f"  {title}", f"    {'case':58s} {'R0 Nm':>8s} {'R1 Nm':>8s} {'sat %':>6s}  status"]
     for row in rows:
-        lines.append(f"    {row['case']:58s} {row['R0_Nm']:8.4f} {row['R1_Nm']:8.4f}  "
-                     f"{row['status']}")
-    lines.append(f"    worst {OBJECTIVES[objective]}: {worst(rows):.4f} Nm")
+        lines.append(f"    {row['case']:58s} {row['R0_Nm']:8.4f} {row['R1_Nm']:8.4f} "
+                     f"{100 * row.get('saturation', math.nan):6.1f}  {row['status']}")
+    lines.append(f"    worst {OBJECTIVES[objective]}: {worst(rows):.4f} Nm (score)")
     return lines
 
 
@@ -435,9 +444,11 @@ def cmd_design(args: argparse.Namespace) -> int:
         raise ScenarioError(f"{source}: jointsim design takes a drivetrain MJCF (.xml) or a "
                             f"scenario (.toml)")
     if not 1 <= args.evaluations <= 10000 or not 1 <= args.seeds <= 100 or \
-            not 0 <= args.corners <= len(CORNERS) or not 0 <= args.check_seeds <= 1000:
+            not 0 <= args.corners <= len(CORNERS) or not 0 <= args.check_seeds <= 1000 or \
+            not 0.0 < args.max_saturation <= 1.0:
         raise ScenarioError(f"--evaluations must be in [1, 10000], --seeds in [1, 100], "
-                            f"--corners in [0, {len(CORNERS)}], --check-seeds in [0, 1000]")
+                            f"--corners in [0, {len(CORNERS)}], --check-seeds in [0, 1000], "
+                            f"--max-saturation in (0, 1]")
     unknown = set(args.profiles.split(",")) - set(PROFILES)
     if unknown:
         raise ScenarioError(f"--profiles {args.profiles}: {', '.join(sorted(unknown))} unknown; "
@@ -462,12 +473,14 @@ def cmd_design(args: argparse.Namespace) -> int:
     start = probe.controller_params if probe.controller == name else CONTROLLERS[name][0]()
     say(f"jointsim design: {name} for {run_label(probe)} (drivetrain {probe.drivetrain.name}, "
         f"delay {probe.run.delay_samples} sample), minimising "
-        f"{STATISTICS[args.statistic]} ({OBJECTIVES[args.objective]})")
+        f"{STATISTICS[args.statistic]} ({OBJECTIVES[args.objective]})"
+        + (f", a case whose voltage is at the limit in more than {100 * args.max_saturation:g} % "
+           f"of its samples scored as failed" if args.max_saturation < 1.0 else ""))
     profiles = [p.strip() for p in args.profiles.split(",") if p.strip()]
     searched = searched_names(start)
     problem, corner_rows = build_problem(source, user, args.seeds, args.corners, start,
                                          searched, say, profiles, name, args.objective,
-                                         args.statistic)
+                                         args.statistic, args.max_saturation)
     engine = problem.scenarios["scenario"].run.engine
     kept = [f"{key} {'unset' if getattr(start, key) is None else getattr(start, key)}"
             for key in SEARCHED if key not in searched and hasattr(start, key)]
@@ -518,7 +531,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     (out / "scenario.toml").write_text(resolved_toml(designed))
     report = {"drivetrain": str(probe.drivetrain), "label": run_label(probe), "engine": engine,
               "controller": name, "objective": OBJECTIVES[args.objective],
-              "statistic": STATISTICS[args.statistic],
+              "statistic": STATISTICS[args.statistic], "max_saturation": args.max_saturation,
               "searched": list(searched),
               "profiles": {k: list(PROFILES[k]) for k in problem.scenarios},
               "start": to_mapping(start), "designed": to_mapping(best),
