@@ -1,6 +1,7 @@
 """Test settings: nothing is written outside temporary directories, rerun analytics stay off.
 
-HOME and MPLCONFIGDIR point into one scratch folder for the session, removed at exit."""
+HOME, MPLCONFIGDIR and Dask's temporary directory point into one scratch folder for the
+session, removed at exit."""
 
 import atexit
 import os
@@ -13,6 +14,9 @@ os.environ.setdefault("MPLCONFIGDIR", os.path.join(_scratch, "mpl"))
 os.environ["RERUN_ANALYTICS"] = "0"
 os.environ["HOME"] = os.path.join(_scratch, "home")
 os.makedirs(os.environ["HOME"], exist_ok=True)
+# Dask's workers and scheduler keep their scratch space (dask-scratch-space) there too, not in
+# the machine's temporary folder, where it would outlive the session.
+os.environ["DASK_TEMPORARY_DIRECTORY"] = os.path.join(_scratch, "dask")
 
 
 SHORT_TIGHTENING = {"joint.rundown_turns": 0.5, "tool.ramp_up_s": 0.02, "tool.pause_s": 0.01,
