@@ -65,9 +65,9 @@ def _max_abs(values: np.ndarray) -> float:
     return float(np.abs(values).max()) if values.size else float("nan")
 
 
-def _peak_time_s(time_s: np.ndarray, values: np.ndarray) -> float:
-    """When |values| is largest (s; the first such instant), nan where there are none."""
-    return float(time_s[np.argmax(np.abs(values))]) if values.size else float("nan")
+def _peak_time_s(time_s: np.ndarray, magnitudes: np.ndarray) -> float:
+    """When the magnitudes are largest (s; the first such instant), nan where there are none."""
+    return float(time_s[np.argmax(magnitudes)]) if magnitudes.size else float("nan")
 
 
 def worst_error_from_snug_ms(metrics: dict[str, Any], side: str) -> float:
@@ -90,8 +90,9 @@ def compute_metrics(trace: Trace, profile: SpeedProfile | ToolWindows, final_tar
     standstill = windows.standstill(f["time_s"])
     hold_error = hold_angle_error_rad(f, spring_stiffness_Nm_per_rad)[standstill]
     e1 = np.abs(error[after_snug])
+    e0 = np.abs(error[before_snug])
     max_error = _max_abs(e1)
-    max_error_before_snug = _max_abs(error[before_snug])
+    max_error_before_snug = _max_abs(e0)
     rms_error = float(np.sqrt(np.mean(e1**2))) if e1.size else float("nan")
     standstill_deg = float(rad_to_deg(_max_abs(hold_error)))
     command = trace.control["voltage_command_V"]
@@ -105,10 +106,8 @@ def compute_metrics(trace: Trace, profile: SpeedProfile | ToolWindows, final_tar
         "max_torque_error_pct": 100.0 * max_error / final_target_Nm,
         "rms_torque_error_after_snug_Nm": rms_error,
         "max_torque_error_before_snug_Nm": max_error_before_snug,
-        "max_torque_error_after_snug_at_s": _peak_time_s(f["time_s"][after_snug],
-                                                          error[after_snug]),
-        "max_torque_error_before_snug_at_s": _peak_time_s(f["time_s"][before_snug],
-                                                           error[before_snug]),
+        "max_torque_error_after_snug_at_s": _peak_time_s(f["time_s"][after_snug], e1),
+        "max_torque_error_before_snug_at_s": _peak_time_s(f["time_s"][before_snug], e0),
         "snug_s": windows.snug_s,
         "standstill_max_angle_error_deg": standstill_deg,
         "peak_voltage_V": _max_abs(f["voltage_V"]),

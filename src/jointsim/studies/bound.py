@@ -438,11 +438,16 @@ class _Window:
         return replace(self, k1=min(self.k1, last * self.substeps))
 
 
-def _start_s(bench: Bench, lead_s: float) -> float:
-    """The window's start (s): the last control instant at or before lead_s before snug."""
+def _start_index(bench: Bench, lead_s: float) -> int:
+    """The window's first control instant: the last at or before lead_s before snug."""
     period = bench.run.timestep_s * bench.run.substeps()
     snug = bench.profile.segment("snug slowdown").end_s
-    return int(np.floor((snug - lead_s) / period + 1e-9)) * period
+    return int(np.floor((snug - lead_s) / period + 1e-9))
+
+
+def _start_s(bench: Bench, lead_s: float) -> float:
+    """The window's start (s): `_start_index`'s instant."""
+    return _start_index(bench, lead_s) * (bench.run.timestep_s * bench.run.substeps())
 
 
 def _window(bench: Bench, lead_s: float, end_s: float, voltage_limit_V: float | None
@@ -454,7 +459,7 @@ def _window(bench: Bench, lead_s: float, end_s: float, voltage_limit_V: float | 
     period = h * s
     v_max = train.parameters().voltage_limit_V if voltage_limit_V is None else voltage_limit_V
     snug = profile.segment("snug slowdown").end_s
-    first = round(_start_s(bench, lead_s) / period)
+    first = _start_index(bench, lead_s)
     last = int(np.ceil(end_s / period - 1e-9))
     if first < 0:
         raise ScenarioError(f"bound: the lead {lead_s:g} s reaches before the start of the run "
