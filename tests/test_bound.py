@@ -191,7 +191,6 @@ def test_unknown_tool_voltages_keep_every_motion_within_the_figure(bench) -> Non
     figure = solution.max_error
     assert figure > 0.2
     period = 1.0 / result.control_rate_Hz
-    instants = result.window_start_s + period * np.arange(len(solution.voltages_V))
     start = solution.states[0]
     real = _errors_under(b, b.profile, start, result.window_start_s, solution.voltages_V,
                          result.substeps)
@@ -201,11 +200,7 @@ def test_unknown_tool_voltages_keep_every_motion_within_the_figure(bench) -> Non
     times = result.window_start_s + b.run.timestep_s * np.arange(len(real))
     for (moved, told, shift), voltages in zip(found.alternatives,
                                               solution.alternative_voltages_V, strict=True):
-        shared = B._shared_periods(instants, told - 1e-9, delay)
-        assert 0 < shared < len(voltages)
-        np.testing.assert_allclose(voltages[:shared], solution.voltages_V[:shared], atol=1e-6)
-        errors = _errors_under(b, moved, start, result.window_start_s, voltages,
-                               result.substeps)
+        errors = _errors_of_a_motion(b, result, moved, told, voltages)
         # while shared and, where the jump comes later, until it comes
         counted = times <= max(told + delay, jump.time_s + shift) + 1e-12
         assert np.abs(errors[counted]).max() <= figure + 1e-4, (shift, told)
@@ -240,12 +235,18 @@ def test_causal_bound_is_above_the_anticipating_one(bench) -> None:
 
 def test_cli_bound_writes_json_and_refuses_bad_input(tmp_path, capsys) -> None:
     out = tmp_path / "bound.json"
-    assert main(["bound", "--set", "run.control_rate_Hz=2000", "--out", str(out)]) == 0
+    assert main(["bound", "--set", "run.control_rate_Hz=2000", "--detect-then-act", "--out",
+                 str(out)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert sum("max |T_m - T_ideal| >=" in line for line in lines) == 3
-    report = json.loads(out.read_text())
-    assert [f["figure"] for f in report["figures"]] == ["window", "causal", "unknown_tool"]
-    assert report["figures"][0]["bound_Nm"] <= report["figures"][1]["bound_Nm"]
+    assert sum("max |T_m - T_ideal| >=" in line for line in lines) == 5
+    figures = {f["figure"]: f for f in json.loads(out.read_text())["figures"]}
+    assert list(figures) == ["window", "causal", "unknown_tool", "detect_then_act",
+                             "detect_then_act_any_sign"]
+    assert figures["window"]["bound_Nm"] <= figures["causal"]["bound_Nm"]
+    sure_of_sign, any_sign = (figures[name]["bound_Nm"] for name in
+                              ("detect_then_act", "detect_then_act_any_sign"))
+    assert any_sign >= sure_of_sign > 0
+    assert "mirror" in figures["detect_then_act_any_sign"]["bounds"]
     assert main(["bound", "--lead-ms", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--lead-ms" in err[0]
@@ -552,3 +553,120 @@ def test_an_unknown_tool_figure_does_not_depend_on_how_long_before_its_jumps_it_
                             for lead in (0.02, 0.025))
     assert at_snug_lead == pytest.approx(sooner, abs=1e-6)
     assert at_snug_lead < 0.5
+
+
+def test_mirrored_jump_is_the_profile_until_its_jump_then_jumps_the_other_way() -> None:
+    """The mirror of a jump: the same motion until it, the acceleration after it as far on the
+    other side of the one before, speed continuous, a plateau after it still a plateau."""
+    from jointsim.studies.bound import mirrored_jump, tool_jumps
+
+    profile = build_bench(load_scenario(None, [])).profile
+    for index, jump in tool_jumps(profile, 0.0, profile.segment("first stop").end_s):
+        mirror = mirrored_jump(profile, index)
+        before = np.linspace(0.0, jump.time_s, 200, endpoint=False)
+        for ours, theirs in zip(profile.sample(before), mirror.sample(before), strict=True):
+            np.testing.assert_allclose(theirs, ours, rtol=0, atol=1e-12)
+        after = mirror.segments[index + 1]
+        assert after.accel_rad_s2 - profile.segments[index].accel_rad_s2 == pytest.approx(
+            -jump.change_rad_s2, rel=1e-12)
+        for left, right in zip(mirror.segments[:-1], mirror.segments[1:], strict=True):
+            assert right.start_speed_rad_s == pytest.approx(left.end_speed_rad_s, abs=1e-12)
+        if index + 2 < len(profile.segments) and profile.segments[index + 2].accel_rad_s2 == 0:
+            assert mirror.segments[index + 2].accel_rad_s2 == 0.0
+
+
+FEW_SHIFTS_S = (1e-4, 3e-4, 8e-4)
+
+
+@pytest.fixture(scope="module")
+def detect_then_act():
+    """The slow-down's jump at 10 kHz (noisy sensors) in the three structures, with fewer
+    moved instants (the test's time): the unknown-tool figure, the detect-then-act one, the
+    detect-then-act one with mirrors, and the last one's LP with its motions."""
+    from jointsim.studies import bound as B
+
+    noisy = build_bench(load_scenario(None, ["run.control_rate_Hz=10000", "run.engine=exact"]))
+    end = noisy.profile.segment("snug slowdown").end_s - 1e-4  # the slowdown's jump only
+    (index, jump), = B.tool_jumps(noisy.profile, B._start_s(noisy, B.LEAD_S), end)
+    window = B._window(noisy, B._unknown_tool_lead(noisy, B.LEAD_S, end),
+                       end + B.LATER_BY_S + B.TAIL_S, None)
+    lp = partial(B.detect_then_act_jump_bound, window, index, jump, B.DETECTION_SIGMA,
+                 window.reference(noisy.profile))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(B, "SHIFTS_S", FEW_SHIFTS_S)
+        found = lp(any_sign=True)
+        figures = {"detect_then_act_any_sign": found.bound.solution.max_error,
+                   "detect_then_act": lp(any_sign=False).bound.solution.max_error,
+                   "unknown_tool": B.jump_bound(window, index, jump, B.DETECTION_SIGMA,
+                                                window.reference(noisy.profile)
+                                                ).bound.solution.max_error}
+    return noisy, figures, index, jump, found
+
+
+def test_detect_then_act_voltages_keep_every_motion_within_the_figure(detect_then_act) -> None:
+    """The detect-then-act LP is a strategy a controller could follow: one voltage sequence (the
+    trunk's, the motion whose jump has not come) shared by every motion until the sensors tell
+    it from the trunk, its own after; on the continuous bench (solve_ivp) every motion's error,
+    its mirror's too, stays within the figure over the whole window, the trunk's until its
+    jump."""
+    from jointsim.studies import bound as B
+
+    b, _, index, jump, found = detect_then_act
+    solution, result = found.bound.solution, found.bound
+    figure = solution.max_error
+    start = solution.states[0]
+    trunk = _errors_under(b, B.later_jump(b.profile, index, B.LATER_BY_S), start,
+                          result.window_start_s, solution.voltages_V, result.substeps)
+    times = result.window_start_s + b.run.timestep_s * np.arange(len(trunk))
+    assert np.abs(trunk[times <= jump.time_s + B.LATER_BY_S]).max() <= figure + 1e-4
+    assert len(found.alternatives) == 2 * (1 + 2 * len(FEW_SHIFTS_S))
+    for (motion, told, shift), voltages in zip(found.alternatives,
+                                               solution.alternative_voltages_V, strict=True):
+        errors = _errors_of_a_motion(b, result, motion, told, voltages)
+        assert np.abs(errors).max() <= figure + 1e-4, (shift, told)
+
+
+def _errors_of_a_motion(b, result, motion, told: float, voltages: np.ndarray) -> np.ndarray:
+    """A motion's error (solve_ivp) under its voltages in the LP `result`, having checked that
+    they are the first motion's until the sensors tell the two apart (told, s) and differ
+    after."""
+    from jointsim.studies import bound as B
+
+    solution = result.solution
+    period = 1.0 / result.control_rate_Hz
+    instants = result.window_start_s + period * np.arange(len(solution.voltages_V))
+    shared = B._shared_periods(instants, told - 1e-9, b.run.delay_samples * period)
+    assert 0 < shared < len(voltages)
+    np.testing.assert_allclose(voltages[:shared], solution.voltages_V[:shared], atol=1e-6)
+    return _errors_under(b, motion, solution.states[0], result.window_start_s, voltages,
+                         result.substeps)
+
+
+def test_not_knowing_the_sign_costs_at_least_what_the_jump_does_before_it_is_seen(
+        detect_then_act) -> None:
+    """Under the same voltages the real motion and its mirror differ by 2 d(t), d what the jump
+    alone does to the error (solve_ivp of both motions under one voltage sequence; any other
+    shared sequence moves both alike), so one of them has |error| >= |d| at every step before
+    its own voltages act: the any-sign figure is at least that, and above the figure that knows
+    the sign, which may brake ahead of a jump whose direction it knows. The detect-then-act
+    figure is at least the unknown-tool one, whose later motions pay for such braking only
+    until told from the real motion."""
+    from jointsim.studies import bound as B
+
+    b, figures, _, _, found = detect_then_act
+    solution, result = found.bound.solution, found.bound
+    (real, told_real, _), (mirror, told_mirror, _) = found.alternatives[:2]
+    assert real is b.profile
+    start, voltages = solution.states[0], solution.voltages_V
+    e_real, e_mirror = (_errors_under(b, motion, start, result.window_start_s, voltages,
+                                      result.substeps) for motion in (real, mirror))
+    period = 1.0 / result.control_rate_Hz
+    instants = result.window_start_s + period * np.arange(len(voltages))
+    acting = instants[B._shared_periods(instants, min(told_real, told_mirror) - 1e-9,
+                                        b.run.delay_samples * period)]
+    times = result.window_start_s + b.run.timestep_s * np.arange(len(e_real))
+    jump_alone = 0.5 * np.abs(e_real - e_mirror)[times <= acting + 1e-12].max()
+    assert jump_alone > 0.1
+    assert figures["detect_then_act_any_sign"] >= jump_alone - 1e-4
+    assert figures["detect_then_act_any_sign"] > 1.3 * figures["detect_then_act"]
+    assert figures["detect_then_act"] >= figures["unknown_tool"] - 1e-6

@@ -225,6 +225,10 @@ def _add_bound(commands: argparse._SubParsersAction) -> None:
                        help="the unknown-tool figure tells a jump from its absence at this "
                             "distance, standard deviations of the sensor noise (a controller "
                             "that must be sure of each jump needs 4-6)")
+    bound.add_argument("--detect-then-act", action="store_true",
+                       help="also the figures of a controller that changes what it does only "
+                            "once it is sure of a jump, its sign known and not (slower: "
+                            "minutes on a fast profile)")
     bound.add_argument("--out", type=Path, default=None, help="write the bound as JSON here")
     bound.set_defaults(handler=_command("studies.bound", "cmd_bound"))
 

@@ -46,8 +46,10 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from functools import partial
+from itertools import combinations
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -81,6 +83,27 @@ FIGURES = {
 }
 """What each figure bounds: the max error over these steps ({sigma}: the detection's
 distance, `BenchBound.bounds`)."""
+DETECT_THEN_ACT_FIGURES = {
+    "detect_then_act": "every step of the window, for a controller that changes what it does "
+                       "only once it is sure of a jump: one voltage sequence while no jump is "
+                       "sure, each motion's own once the sensors tell its jump (at instants "
+                       "within 1.2 ms of the real one) at {sigma:g} standard deviations; the "
+                       "jump's size and sign known",
+    "detect_then_act_any_sign": "as detect_then_act, with each jump's mirror (the same size, "
+                                "the other sign, at the same instants) among the motions: the "
+                                "jump's sign unknown too",
+}
+"""The `jointsim bound --detect-then-act` figures (`detect_then_act_jump_bound`): the
+unknown-tool figure's decision model made causal. There the alternatives share voltages with
+the real motion only, so the real motion may brake at the instant its jump comes and a motion
+whose jump comes later pays only until it is told from the real one (a relaxation). Here every
+motion shares the voltages of the motion whose jump has not come until the sensors tell it
+from that one, and any two motions until they tell those two apart. Neither is a lower bound
+for every controller: a linear filter reacts in proportion to evidence weaker than the test's
+(on the default bench at 10 and 20 kHz and on the 1000/400 rpm profile lqg's error is below
+the any-sign figure at 3 sigma, above the sign-known one; README: Physical bound). They show
+what a controller that acts only on sure detections can reach, and what knowing the jump's
+sign is worth. Slower than unknown_tool: every motion's error counts over the whole window."""
 METHODS = ("highs-ipm", "highs", "highs-ds")
 """scipy's HiGHS: its interior point (with crossover, so the optimum is a vertex: 5-10 times
 faster than the dual simplex on the unknown-tool figure's LPs with many alternatives); where it
@@ -94,7 +117,7 @@ end of the final stop is the same to 1e-10 (tests/test_bound.py) and 40 times sl
 soft joint's 1.7 s second stage `jointsim bound` took more than 15 min against 30 s."""
 LEAD_S = 0.02
 """Default time the window starts before snug (s)."""
-UNANTICIPATED = ("causal", "unknown_tool")
+UNANTICIPATED = ("causal", "unknown_tool", *DETECT_THEN_ACT_FIGURES)
 """The figures of a controller that does not know the future."""
 LATER_BY_S = 2e-3
 """How much later the last alternative motion's jump comes (s): longer than any detection."""
@@ -131,8 +154,8 @@ class TrackingProblem:
     (a control instant; None: free, the LP chooses it, the same for every reference, a
     relaxation, so the result stays a lower bound); v_max_V: the voltage limit. n must be a
     whole number of periods. `alternatives`: other references, each sharing the first's
-    voltages for its first periods; the LP bounds the max error over all of them (the
-    solution's trajectory is the first's)."""
+    voltages for its first periods, and `pairs` any two references' for theirs; the LP bounds
+    the max error over all of them (the solution's trajectory is the first's)."""
 
     phi: np.ndarray
     gamma: np.ndarray
@@ -144,6 +167,9 @@ class TrackingProblem:
     x_init: np.ndarray | None
     v_max_V: float
     alternatives: tuple[Alternative, ...] = ()
+    pairs: tuple[tuple[int, int, int], ...] = ()
+    """(a, b, periods): references a and b (0 the first, then the alternatives) also share
+    their first `periods` voltages."""
 
     def references(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """(forcing, offset, counted) of the first reference and of every alternative."""
@@ -241,6 +267,14 @@ def solve_tracking(p: TrackingProblem) -> TrackingSolution:
             (np.r_[np.ones(len(rows)), -np.ones(len(rows))],
              (np.tile(rows, 2), np.r_[columns, b * n_block + columns])),
             shape=(len(rows), n_var - 1)))
+    links = _pair_links(p, periods)
+    if links:
+        a, b, period = np.array(links).T
+        rows = np.arange(len(links))
+        equal.append(sparse.csr_matrix(
+            (np.r_[np.ones(len(rows)), -np.ones(len(rows))],
+             (np.tile(rows, 2), np.r_[a * n_block + n_x + period, b * n_block + n_x + period])),
+            shape=(len(rows), n_var - 1)))
     eq = sparse.vstack(equal, format="csr")
     eq_rhs = np.concatenate([block[1] for block in blocks] + [np.zeros(m.shape[0])
                                                               for m in equal[1:]])
@@ -273,6 +307,28 @@ def solve_tracking(p: TrackingProblem) -> TrackingSolution:
                             error=error, n_variables=n_var,
                             n_constraints=ub.shape[0] + eq.shape[0], solve_s=solve_s,
                             alternative_voltages_V=others)
+
+
+def _pair_links(p: TrackingProblem, periods: int) -> list[tuple[int, int, int]]:
+    """(a, b, period): the voltage equalities `pairs` adds that the others do not imply (per
+    period, a spanning forest over the references the first's sharing leaves apart), so that
+    the equality rows stay independent (the interior point method fails on dependent ones)."""
+    links = []
+    for period in range(periods):
+        parent = [0] + [0 if period < other.shared_periods else b
+                        for b, other in enumerate(p.alternatives, start=1)]
+        for a, b, shared_periods in p.pairs:
+            root_a, root_b = _root(parent, a), _root(parent, b)
+            if period < shared_periods and root_a != root_b:
+                parent[root_a] = root_b
+                links.append((a, b, period))
+    return links
+
+
+def _root(parent: list[int], i: int) -> int:
+    while parent[i] != i:
+        i = parent[i]
+    return i
 
 
 def _dynamics(periods: int, nx: int, phi_s: np.ndarray, gamma_s: np.ndarray, v_col: int,
@@ -312,7 +368,8 @@ class BenchBound:
     @property
     def bounds(self) -> str:
         """What the figure bounds (FIGURES)."""
-        return FIGURES[self.figure].format(sigma=self.detection_sigma)
+        described = {**FIGURES, **DETECT_THEN_ACT_FIGURES}[self.figure]
+        return described.format(sigma=self.detection_sigma)
 
     @property
     def anticipation(self) -> bool:
@@ -486,11 +543,13 @@ def _window(bench: Bench, lead_s: float, end_s: float, voltage_limit_V: float | 
 
 
 def _solve(window: _Window, figure: str, forcing: np.ndarray, offset: np.ndarray,
-           alternatives: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = ()
-           ) -> BenchBound:
+           alternatives: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = (),
+           counted: np.ndarray | None = None,
+           pairs: Sequence[tuple[int, int, float]] = ()) -> BenchBound:
     """The LP of one window, with alternatives (forcing, offset, counted, shared_until_s) that
     share their voltages with the first reference for the periods computed at or before
-    shared_until_s."""
+    shared_until_s; counted: the first reference's counted steps (default: all); pairs:
+    (a, b, shared_until_s), two references (0 the first) that also share theirs."""
     bench, s = window.bench, window.substeps
     h = bench.run.timestep_s
     times = window.times
@@ -500,9 +559,12 @@ def _solve(window: _Window, figure: str, forcing: np.ndarray, offset: np.ndarray
                    for forcing_b, offset_b, counted_b, until_s in alternatives)
     problem = TrackingProblem(phi=window.phi, gamma=window.gamma, forcing=forcing,
                               output_row=window.output, offset=offset,
-                              counted=np.ones(len(times), bool), substeps=s,
+                              counted=np.ones(len(times), bool) if counted is None else counted,
+                              substeps=s,
                               x_init=window.x_init, v_max_V=window.v_max_V,
-                              alternatives=others)
+                              alternatives=others,
+                              pairs=tuple((a, b, _shared_periods(times[::s], until_s, delay_s))
+                                          for a, b, until_s in pairs))
     return BenchBound(figure=figure, solution=solve_tracking(problem),
                       window_start_s=window.k0 * h, window_end_s=window.k1 * h,
                       snug_s=bench.profile.segment("snug slowdown").end_s,
@@ -517,11 +579,14 @@ def figure_end_s(bench: Bench) -> float:
 
 
 def bench_figures(bench: Bench, lead_s: float = LEAD_S,
-                  detection_sigma: float = DETECTION_SIGMA) -> list[BenchBound]:
-    """Every figure of FIGURES, each over its window (`figure_end_s`); detection_sigma: the
-    unknown-tool figure's (DETECTION_SIGMA)."""
+                  detection_sigma: float = DETECTION_SIGMA, detect_then_act: bool = False
+                  ) -> list[BenchBound]:
+    """Every figure of FIGURES (and of DETECT_THEN_ACT_FIGURES with `detect_then_act`), each
+    over its window (`figure_end_s`); detection_sigma: the figures' with noise
+    (DETECTION_SIGMA)."""
+    figures = [*FIGURES, *(DETECT_THEN_ACT_FIGURES if detect_then_act else ())]
     return [bench_bound(bench, figure, lead_s, figure_end_s(bench),
-                        detection_sigma=detection_sigma) for figure in FIGURES]
+                        detection_sigma=detection_sigma) for figure in figures]
 
 
 def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
@@ -533,11 +598,14 @@ def bench_bound(bench: Bench, figure: str = "window", lead_s: float = LEAD_S,
     detection_sigma: the unknown-tool figure's distance (standard deviations)."""
     profile = bench.profile
     end_s = profile.segment("final stop").end_s if end_s is None else end_s
-    if figure == "unknown_tool":
+    if figure == "unknown_tool" or figure in DETECT_THEN_ACT_FIGURES:
         longer = min(end_s + LATER_BY_S + TAIL_S, profile.duration_s)
         window = _window(bench, _unknown_tool_lead(bench, lead_s, end_s), longer,
                          voltage_limit_V)
-        return unknown_tool_bound(window, end_s, detection_sigma, _start_s(bench, lead_s))
+        jump_lp = jump_bound if figure == "unknown_tool" else partial(
+            detect_then_act_jump_bound, any_sign=figure == "detect_then_act_any_sign")
+        return replace(unknown_tool_bound(window, end_s, detection_sigma,
+                                          _start_s(bench, lead_s), jump_lp), figure=figure)
     window = _window(bench, lead_s, end_s, voltage_limit_V)
     forcing, offset, angle = window.reference(profile)
     if figure == "window":
@@ -651,8 +719,8 @@ def told_apart_at(window: _Window, first: tuple[np.ndarray, np.ndarray],
     return float("inf")
 
 
-def unknown_tool_bound(window: _Window, end_s: float, sigmas: float, from_s: float
-                       ) -> BenchBound:
+def unknown_tool_bound(window: _Window, end_s: float, sigmas: float, from_s: float,
+                       jump_lp: Callable[..., JumpBound] | None = None) -> BenchBound:
     """The unknown-tool figure: for every jump of the tool's acceleration in the window, the
     LP with the same motion with that jump moved (`jump_shifts`): each alternative shares the
     voltages computed until the sensors tell it from the real motion, and its error counts
@@ -667,12 +735,14 @@ def unknown_tool_bound(window: _Window, end_s: float, sigmas: float, from_s: flo
     JUMP_LEAD_S before the earliest alternative's, in a free state (a relaxation), so that a
     long first stage (the soft joint's) does not make the LPs long. from_s: the first instant
     whose jumps count (the window may start earlier, to give the jumps' motions room:
-    `_unknown_tool_lead`)."""
+    `_unknown_tool_lead`); jump_lp: each jump's LP (default `jump_bound`; the
+    detect-then-act figures' `detect_then_act_jump_bound`)."""
+    jump_lp = jump_bound if jump_lp is None else jump_lp
     profile = window.bench.profile
     worst, jumps = None, []
     reference = window.reference(profile)
     for index, jump in tool_jumps(profile, from_s, end_s):
-        found = jump_bound(window, index, jump, sigmas, reference)
+        found = jump_lp(window, index, jump, sigmas, reference)
         jumps.append(found.jump)
         if worst is None or found.bound.solution.max_error > worst.solution.max_error:
             worst = replace(found.bound,
@@ -727,6 +797,75 @@ def jump_bound(window: _Window, index: int, jump: ToolJump, sigmas: float,
     return JumpBound(replace(jump, told_apart_s=alternatives[-1][3]), bound, motions)
 
 
+def detect_then_act_jump_bound(window: _Window, index: int, jump: ToolJump, sigmas: float,
+                               reference: tuple[np.ndarray, np.ndarray, np.ndarray],
+                               any_sign: bool = False) -> JumpBound:
+    """The detect-then-act figures' LP (DETECT_THEN_ACT_FIGURES) of the jump at the end of
+    segment `index`. The trunk is the motion whose jump has not come (it comes LATER_BY_S
+    later; its error counts until then); the branches are the real motion and the same jump
+    moved both ways (`jump_shifts`), with any_sign also each one's mirror (`mirrored_jump`).
+    Each branch has the trunk's voltages until the sensors tell it from the trunk, and any two
+    branches each other's until the sensors tell them apart (jumps a period apart share long
+    after each is told from the trunk); every branch's error counts over the whole window: a
+    controller that brakes before it is sure of a jump does so in every motion, whether the
+    jump comes then, later or the other way. Every pair the unknown-tool figure shares (the
+    real motion and each moved one) shares here too, and more motions count for longer, so
+    this figure is not below that one over the same window. reference: the window's
+    `reference` of the real motion."""
+    profile = window.bench.profile
+    period = window.bench.run.timestep_s * window.substeps
+    shifts = [0.0] + [shift for shift in jump_shifts(profile, index, period)
+                      if shift != LATER_BY_S]
+    trunk = window.reference(later_jump(profile, index, LATER_BY_S))
+    motions, references = [], []
+    for shift in shifts:
+        moved = later_jump(profile, index, shift) if shift else profile
+        for motion in (moved, mirrored_jump(moved, index)) if any_sign else (moved,):
+            motions.append((motion, shift))
+            references.append(reference if motion is profile else window.reference(motion))
+    last = window.times[-1]
+    told = [min(told_apart_at(window, (trunk[0], trunk[2]), (forcing_b, angle_b), sigmas), last)
+            for forcing_b, _, angle_b in references]
+    # Two branches that the sensors tell apart later than each from the trunk share longer.
+    pairs = []
+    for i, j in combinations(range(len(references)), 2):
+        apart = told_apart_at(window, references[i][::2], references[j][::2], sigmas)
+        if apart > min(told[i], told[j]):
+            pairs.append((i + 1, j + 1, min(apart, last) - 1e-9))
+    short = window.started_at(jump.time_s + min(shifts) - JUMP_LEAD_S).ended_at(
+        max(told) + TAIL_S)
+    steps = slice(short.k0 - window.k0, short.k1 - window.k0)
+    everywhere = np.ones(short.k1 - short.k0, bool)
+    shared = [(forcing_b[steps], offset_b[steps], everywhere, told_b - 1e-9)
+              for (forcing_b, offset_b, _), told_b in zip(references, told, strict=True)]
+    bound = _solve(short, "detect_then_act", trunk[0][steps], trunk[1][steps], shared,
+                   counted=short.times <= jump.time_s + LATER_BY_S + 1e-12, pairs=pairs)
+    return JumpBound(replace(jump, told_apart_s=told[0]), bound,
+                     tuple((motion, told_b, shift)
+                           for (motion, shift), told_b in zip(motions, told, strict=True)))
+
+
+def mirrored_jump(profile: SpeedProfile, index: int) -> SpeedProfile:
+    """The profile whose acceleration jumps the other way, by as much, at the end of segment
+    `index` (the next segment lasts as long; a plateau after it stays a plateau, at the speed
+    it is reached at): identical to the profile until that jump."""
+    segments = profile.segments
+    before, after = segments[index], segments[index + 1]
+    mirrored_accel = 2.0 * before.accel_rad_s2 - after.accel_rad_s2
+    pieces, carried = [], 0.0
+    for k, seg in enumerate(segments):
+        start = seg.start_speed_rad_s if k <= index else carried
+        if k == index + 1:
+            end = start + mirrored_accel * seg.duration_s
+        elif k > index + 1 and seg.accel_rad_s2 == 0.0:
+            end = start
+        else:
+            end = seg.end_speed_rad_s
+        pieces.append((seg.name, seg.duration_s, start, end))
+        carried = end
+    return SpeedProfile(pieces)
+
+
 def jump_shifts(profile: SpeedProfile, index: int, period_s: float) -> list[float]:
     """How far the alternatives move the jump at the end of segment `index` (s): SHIFTS_S
     both ways in whole periods (earlier only while the segment still lasts), then LATER_BY_S
@@ -749,7 +888,8 @@ def cmd_bound(args: argparse.Namespace) -> int:
         raise ScenarioError(f"{scenario.source} [tool]: the bound needs the tool's motion in "
                             f"advance: kind = \"profile\" (a program decides it during the run)")
     bench = build_bench(scenario)
-    bounds = bench_figures(bench, args.lead_ms * 1e-3, args.detection_sigma)
+    bounds = bench_figures(bench, args.lead_ms * 1e-3, args.detection_sigma,
+                           args.detect_then_act)
     window = bounds[0]
     print(f"jointsim bound: {run_label(scenario)}  (drivetrain {scenario.drivetrain.name}, "
           f"{window.control_rate_Hz / 1e3:g} kHz ZOH, |v| <= {window.voltage_limit_V:g} V; no "
