@@ -194,6 +194,25 @@ class LQGParams:
     jump_filter_voltage_psd: float = param(1.0, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
                                            doc="the tool-jump detector's filter: the "
                                                "circuit's voltage error's")
+    anticipation_bias_Nm: float = param(0.0, unit="Nm", lo=0.0, hi=100.0,
+                                        doc="while the tool turns at a steady speed, track "
+                                            "this much below the law, since the next jump of "
+                                            "a turning tool is a braking one, which drives the "
+                                            "error up (0: off; README: lqg's braking "
+                                            "anticipation)")
+    anticipation_hold_s: float = param(1e-3, unit="s", lo=0.0, hi=1.0,
+                                       doc="braking anticipation: how long the tool's phase "
+                                           "(steady or not) must last before the bias moves")
+    anticipation_ramp_s: float = param(1e-3, unit="s", lo=0.0, lo_open=True, hi=1.0,
+                                       doc="braking anticipation: the bias moves between 0 "
+                                           "and its size in this time")
+    anticipation_speed_rad_s: float = param(5.0, unit="rad/s", lo=0.0, hi=1e4,
+                                            doc="braking anticipation: slower than this the "
+                                                "tool stands (no bias)")
+    anticipation_accel_rad_s2: float = param(3000.0, unit="rad/s^2", lo=0.0, lo_open=True,
+                                             hi=1e9, doc="braking anticipation: an estimated "
+                                                         "tool acceleration beyond this is "
+                                                         "not a steady speed (no bias)")
     identify_s: float = param(0.05, unit="s", lo=0.0, hi=1e3,
                               doc="fit the motor's J_m, k_m, R and L (k_m, R and L where "
                                   "the transducer's torque is not the rotor's whole load) to "
@@ -358,10 +377,13 @@ def preview_gains(problem: LQProblem, weight_torque_Nm: float, steps: int) -> np
 # their rest offsets (n_o), the accelerating shape (1 + n_o, rotor first;
 # `ChainModel.accelerating_twist_per_rad_s2`; [0] on a two-mass bench), the jump detector's
 # block (`jumps.jump_block`; [0]: none), the preview block (`previewed`; [0]: none), the
-# voltage-limited law's block (`constrained.constrained_block`; [0]: none)];
+# voltage-limited law's block (`constrained.constrained_block`; [0]: none), the braking
+# anticipation's block (`anticipation_bias`, the last ANTICIPATION_SIZE)];
 # state: [estimate (n_x), torque integral, feedback voltage, command in the drive, started,
-# the feedforward filter's estimate (n_x), the jump detector's memory].
+# the feedforward filter's estimate (n_x), the jump detector's memory, the braking
+# anticipation's memory (the last ANTICIPATION_MEMORY)].
 _STATES, _OTHERS, _SEPARATE, _TRANSDUCER_INERTIA, _GAIN = 11, 12, 13, 14, 15
+ANTICIPATION_SIZE, ANTICIPATION_MEMORY = 5, 3
 TOOL_ACCEL = 5  # BENCH_STATES' tool acceleration
 
 
@@ -410,6 +432,30 @@ def _predict(filter_form: np.ndarray, feedforward_form: np.ndarray, jump_params:
         kalman_predict(feedforward_form, n_x, x_ff, u, work)
     if jumps:
         jump_predict(jump_params, n_x, detector, u, work)
+
+
+@jit(inline=True)
+def anticipation_bias(block: np.ndarray, memory: np.ndarray, speed_rad_s: float,
+                      accel_rad_s2: float, period_s: float) -> float:
+    """The braking anticipation's reference offset (Nm) this sample, from the estimated tool
+    speed and acceleration: -size while the tool turns at a steady speed, 0 while it stands,
+    brakes or speeds up; it moves towards that target at size per ramp once the target has
+    held for hold seconds (so the offset does not follow noise, and it does not move while a
+    jump's error is at its peak). block: [size Nm, speed threshold rad/s, acceleration
+    threshold rad/s^2, hold s, ramp s]; memory: [the offset, its target, how long the target
+    has held (s)]."""
+    size, speed_min, accel_min, hold_s, ramp_s = block[0], block[1], block[2], block[3], block[4]
+    if size == 0.0:
+        return 0.0
+    steady = abs(speed_rad_s) >= speed_min and abs(accel_rad_s2) <= accel_min
+    target = -size if steady else 0.0
+    if target != memory[1]:
+        memory[1], memory[2] = target, 0.0
+    memory[2] += period_s
+    if memory[2] >= hold_s:
+        step = size / ramp_s * period_s
+        memory[0] += min(max(target - memory[0], -step), step)
+    return memory[0]
 
 
 @jit(KERNEL_SIGNATURE)
@@ -473,9 +519,13 @@ def lqg_update(params: np.ndarray, state: np.ndarray, measurement: np.ndarray,
         acting_time += period
     ahead = x  # where the command acts; x changes again only after its last use
     accel_ff = x_ff[5] if separate else ahead[5]
+    # A turning tool brakes next, and a braking jump drives the error up: track below the law.
+    bias = anticipation_bias(params[-ANTICIPATION_SIZE:], state[-ANTICIPATION_MEMORY:],
+                             tool_speed, tool_accel, period)
+    torque_now += bias
     torque_r, rate_r, speed_r, accel_r, jerk_r = reference_values(
         smooth, k_s, screw_inertia, ahead[3], ahead[4], accel_ff,
-        scheduled_torque(schedule, acting_time))
+        scheduled_torque(schedule, acting_time) + bias)
     i_ff, di_ff = feedforward_current(J, b, K, torque_r, rate_r, speed_r, accel_r, jerk_r)
     i_ff -= ahead[6] / K
     v_ff = R * i_ff + K * speed_r + L * di_ff
@@ -580,10 +630,12 @@ class LQGController(KernelController):
              plant.voltage_limit_V, p.error_limit_Nm, n_x, len(shape), float(separate),
              transducer_inertia],
             problem.gain(), forms[0], forms[-1], law.form, schedule, shape, offsets, accelerating,
-            detector, self.preview_block(problem), self.constrained_block(problem)])
+            detector, self.preview_block(problem), self.constrained_block(problem),
+            [p.anticipation_bias_Nm, p.anticipation_speed_rad_s, p.anticipation_accel_rad_s2,
+             p.anticipation_hold_s, p.anticipation_ramp_s]])
         memory = jump_memory_size(n_x, int(detector[0]))
         self.set_kernel(ControllerKernel(lqg_update, kernel_params,
-                                         np.zeros(2 * n_x + 4 + memory)))
+                                         np.zeros(2 * n_x + 4 + memory + ANTICIPATION_MEMORY)))
 
     def jump_filter_noise(self) -> tuple[float, ...]:
         """The jump detector's filter: the tool's acceleration held between jumps, little
