@@ -209,7 +209,7 @@ class LQGParams:
     anticipation_speed_rad_s: float = param(5.0, unit="rad/s", lo=0.0, hi=1e4,
                                             doc="braking anticipation: slower than this the "
                                                 "tool stands (no bias)")
-    anticipation_accel_rad_s2: float = param(3000.0, unit="rad/s^2", lo=0.0, lo_open=True,
+    anticipation_accel_rad_s2: float = param(2000.0, unit="rad/s^2", lo=0.0, lo_open=True,
                                              hi=1e9, doc="braking anticipation: an estimated "
                                                          "tool acceleration beyond this is "
                                                          "not a steady speed (no bias)")
