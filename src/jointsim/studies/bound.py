@@ -663,11 +663,20 @@ def later_jump(profile: SpeedProfile, index: int, later_by_s: float) -> SpeedPro
     """The profile whose segment `index` lasts later_by_s longer (at its own acceleration), the
     segments after it unchanged but for the speed they start from (a plateau stays a plateau):
     a tool motion identical to the profile until its jump at the end of that segment."""
+    changed = profile.segments[index]
+    return _with_segment(profile, index, changed.duration_s + later_by_s, changed.accel_rad_s2)
+
+
+def _with_segment(profile: SpeedProfile, index: int, duration_s: float, accel_rad_s2: float
+                  ) -> SpeedProfile:
+    """The profile with segment `index` lasting duration_s at accel_rad_s2 from its own start
+    speed, the segments after it unchanged but for the speed they start from (a plateau stays
+    a plateau): identical to the profile until that segment."""
     pieces, carried = [], 0.0
     for k, seg in enumerate(profile.segments):
-        duration = seg.duration_s + (later_by_s if k == index else 0.0)
+        duration = duration_s if k == index else seg.duration_s
         start = seg.start_speed_rad_s if k <= index else carried
-        end = start + seg.accel_rad_s2 * duration if k == index else (
+        end = start + accel_rad_s2 * duration if k == index else (
             start if k > index and seg.accel_rad_s2 == 0.0 else seg.end_speed_rad_s)
         pieces.append((seg.name, duration, start, end))
         carried = end
@@ -824,8 +833,9 @@ def detect_then_act_jump_bound(window: _Window, index: int, jump: ToolJump, sigm
             motions.append((motion, shift))
             references.append(reference if motion is profile else window.reference(motion))
     last = window.times[-1]
-    told = [min(told_apart_at(window, (trunk[0], trunk[2]), (forcing_b, angle_b), sigmas), last)
-            for forcing_b, _, angle_b in references]
+    # told_apart_at compares (forcing, tool angle): a reference's first and last
+    told = [min(told_apart_at(window, trunk[::2], branch[::2], sigmas), last)
+            for branch in references]
     # Two branches that the sensors tell apart later than each from the trunk share longer.
     pairs = []
     for i, j in combinations(range(len(references)), 2):
@@ -849,21 +859,9 @@ def mirrored_jump(profile: SpeedProfile, index: int) -> SpeedProfile:
     """The profile whose acceleration jumps the other way, by as much, at the end of segment
     `index` (the next segment lasts as long; a plateau after it stays a plateau, at the speed
     it is reached at): identical to the profile until that jump."""
-    segments = profile.segments
-    before, after = segments[index], segments[index + 1]
-    mirrored_accel = 2.0 * before.accel_rad_s2 - after.accel_rad_s2
-    pieces, carried = [], 0.0
-    for k, seg in enumerate(segments):
-        start = seg.start_speed_rad_s if k <= index else carried
-        if k == index + 1:
-            end = start + mirrored_accel * seg.duration_s
-        elif k > index + 1 and seg.accel_rad_s2 == 0.0:
-            end = start
-        else:
-            end = seg.end_speed_rad_s
-        pieces.append((seg.name, seg.duration_s, start, end))
-        carried = end
-    return SpeedProfile(pieces)
+    before, after = profile.segments[index], profile.segments[index + 1]
+    return _with_segment(profile, index + 1, after.duration_s,
+                         2.0 * before.accel_rad_s2 - after.accel_rad_s2)
 
 
 def jump_shifts(profile: SpeedProfile, index: int, period_s: float) -> list[float]:
