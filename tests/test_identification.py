@@ -1,7 +1,7 @@
 """The motor fit (controllers/identification.py) against a bench integrated by solve_ivp with
 known parameters, and in the loop: lqg designed 10 % off recovers the plant's parameters and
-most of its accuracy, behind a gear the circuit alone gives k_m, R and L, and it is the same
-whatever the run's chunking."""
+most of its accuracy, behind a gear the circuit alone gives k_m, R and L, on a chain whose rotor
+the transducer loads it measures J_m, and it is the same whatever the run's chunking."""
 
 from pathlib import Path
 
@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import scipy.integrate
 
+from jointsim.controllers.chain import BenchChain
 from jointsim.controllers.identification import (
     CIRCUIT_FITTED,
     FITTED,
@@ -25,7 +26,10 @@ TRUE = {"rotor_inertia_kgm2": 1.5e-3, "torque_constant_Nm_per_A": 0.8, "resistan
         "inductance_H": 3e-3}
 FRICTION_NMS, SPRING_NM_PER_RAD = 2e-3, 600.0
 WORST_CORNER = {"rotor_inertia_kgm2": 1.1, "torque_constant_Nm_per_A": 0.9}
-GEAR_STAGE = Path(__file__).parents[1] / "models" / "drivetrains" / "gear_stage" / "gear_stage.xml"
+DRIVETRAINS = Path(__file__).parents[1] / "models" / "drivetrains"
+GEAR_STAGE = DRIVETRAINS / "gear_stage" / "gear_stage.xml"
+THREE_MASS = DRIVETRAINS / "three_mass" / "three_mass.xml"
+THREE_MASS_SCENARIO = DRIVETRAINS.parent / "scenarios" / "three_mass_two_stage_hard.toml"
 TEN_KHZ_DELAYED = ["run.control_rate_Hz=10000", "run.delay_samples=1", 'run.engine="exact"']
 
 
@@ -79,6 +83,83 @@ def test_the_circuit_alone_gives_k_m_r_l_and_reads_the_speed_after_the_gear():
                        gear_ratio=4.0)
     assert geared.values[0] == pytest.approx(fit.values[0] / 4.0, rel=1e-12)
     assert geared.values[1:] == fit.values[1:]
+
+
+def _chain_history(n: int = 3000, seed: int = 2) -> tuple[np.ndarray, float, float]:
+    """Rows as `_bench_history` of a rotor tied by a transducer (stiffness, damping) to a
+    flange that a spring ties to the accelerating tool, by solve_ivp; the transducer reads its
+    own stiffness x twist. Returns (history, the rotor's inertia, the flange's)."""
+    J, K, R, L = (TRUE[name] for name in FITTED)
+    J_f, k_tr, d_tr = 4e-4, 2e4, 0.5
+    rng = np.random.default_rng(seed)
+    applied = 40.0 * rng.standard_normal(n) + np.linspace(0.0, 60.0, n)
+
+    def rhs(t, z, volts):
+        i, theta, w, flange, w_f = z
+        coupling = k_tr * (theta - flange) + d_tr * (w - w_f)
+        spring = SPRING_NM_PER_RAD * (flange - 30.0 * t**2)
+        return [(volts - R * i - K * w) / L, w, (K * i - FRICTION_NMS * w - coupling) / J,
+                w_f, (coupling - spring) / J_f]
+
+    states = [np.zeros(5)]
+    for k in range(n - 1):
+        states.append(scipy.integrate.solve_ivp(
+            rhs, (k * PERIOD_S, (k + 1) * PERIOD_S), states[-1], args=(applied[k],),
+            rtol=1e-10, atol=1e-12).y[:, -1])
+    z = np.array(states)
+    torque = k_tr * (z[:, 1] - z[:, 3])
+    commands = np.concatenate([applied[1:], np.zeros(1)])
+    history = np.column_stack([np.arange(n) * PERIOD_S, z[:, 0] + 0.05 * rng.standard_normal(n),
+                               z[:, 1], z[:, 2], torque + 0.05 * rng.standard_normal(n),
+                               commands])
+    return history, J, J_f
+
+
+def test_where_the_transducer_loads_the_rotor_the_fit_measures_it_and_adds_the_lumped_masses():
+    """A chain rotor - transducer - flange - spring - tool: the rotor equation with the
+    transducer's torque gives the rotor's inertia; the two-mass J_m that lumps the flange
+    with it is that plus the flange's."""
+    history, rotor, flange = _chain_history()
+    fit = fit_motor(history, PERIOD_S, 1, 1e3, FRICTION_NMS, window=5,
+                    lumped_inertia_kgm2=flange)
+    assert fit.names == FITTED
+    assert fit.values[0] == pytest.approx(rotor + flange, rel=0.01)
+    for name, value in zip(FITTED[1:], fit.values[1:], strict=True):
+        assert value == pytest.approx(TRUE[name], rel=0.01), name
+
+
+def test_which_chains_have_their_rotor_loaded_by_the_transducer():
+    """three_mass's transducer is the coupling at the rotor (the flange, 3e-4 kg m^2 in its
+    MJCF, is lumped beyond it); gear_stage's sits behind the gear mesh."""
+    three = BenchChain.from_drivetrain(build_bench(load_scenario(THREE_MASS)).drivetrain)
+    gear = BenchChain.from_drivetrain(build_bench(load_scenario(GEAR_STAGE)).drivetrain)
+    assert three.rotor_loaded_by_transducer and not gear.rotor_loaded_by_transducer
+    assert three.lumped_inertia_kgm2 == pytest.approx(3e-4, rel=1e-9)
+
+
+def test_on_three_mass_the_fit_finds_j_m_and_the_corner_runs_as_the_nominal_design():
+    """lqg on three_mass (its scenario's design on the full chain) at 10 kHz with the delay,
+    designed with J_m 10 % low: the fit measures the lumped J_m within 2 %, and the run then
+    scores as the design on the true parameters does, where without the fit it is 0.1 Nm
+    worse."""
+    corner = {"rotor_inertia_kgm2": 0.9, "resistance_ohm": 1.1, "inductance_H": 1.1,
+              "torque_constant_Nm_per_A": 1.1}
+    r1 = {}
+    for label, identify_s, factors in (("nominal", 0.05, {}), ("fixed", 0.0, corner),
+                                       ("fitted", 0.05, corner)):
+        scenario = load_scenario(THREE_MASS_SCENARIO, overrides=[
+            *TEN_KHZ_DELAYED, f"controller.lqg.identify_s={identify_s}"])
+        bench = build_bench(scenario)
+        truth = bench.drivetrain.parameters()
+        if factors:
+            redesign(bench, scenario.controller, scenario.controller_params, factors)
+        metrics = run_bench(scenario, bench).metrics
+        r1[label] = metrics["max_torque_error_after_snug_Nm"]
+    assert metrics["identification"] == "applied"
+    for name in FITTED:
+        assert metrics[f"identified_{name}"] == pytest.approx(getattr(truth, name), rel=0.02)
+    assert abs(r1["fitted"] - r1["nominal"]) < 0.02
+    assert r1["fixed"] > r1["nominal"] + 0.1
 
 
 def test_the_fit_reads_the_commands_with_the_computation_delay():

@@ -84,6 +84,26 @@ class BenchChain:
         spring. Then the model-based controllers keep their two-mass design."""
         return self.joints == 1 and self.transducer_is_spring
 
+    @property
+    def rotor_loaded_by_transducer(self) -> bool:
+        """Whether the transducer's torque is all the elastic torque on the rotor: its tendon
+        is the only one at the rotor, whose angle it reads with coefficient 1 (the motor fit
+        then measures J_m on the rotor equation)."""
+        stiffness = (np.array(self.stiffness_without_spring_Nm_per_rad)
+                     + self.nominal.spring_stiffness_Nm_per_rad
+                     * np.outer(self.spring_coefficients, self.spring_coefficients))
+        transducer = np.array(self.transducer_coefficients)
+        k_tr = (self.nominal.spring_stiffness_Nm_per_rad if self.transducer_is_spring
+                else self.transducer_stiffness_Nm_per_rad)
+        return bool(transducer[0] == 1.0 and np.allclose(
+            stiffness[0], k_tr * transducer, rtol=1e-9, atol=1e-9 * k_tr))
+
+    @property
+    def lumped_inertia_kgm2(self) -> float:
+        """What the two-mass J_m lumps beyond the rotor joint's own inertia (kg m^2)."""
+        return (self.nominal.rotor_inertia_kgm2 * self.nominal.gear_ratio**2
+                - self.inertia_kgm2[0])
+
     def model(self, plant: DrivetrainParameters) -> ChainModel:
         """The chain's matrices for the parameters a controller believes."""
         nominal = self.nominal

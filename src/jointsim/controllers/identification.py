@@ -16,10 +16,13 @@ i, w and T are the measured current, motor speed and transducer torque (trapezoi
 between samples), v the voltage the drive applied (the command clamped to the limit, held over
 each period, one period later with a computation delay), b_m the believed viscous friction. The
 rotor equation is solved first; its k_m is the back-emf constant of the circuit's. It holds where
-the transducer's torque is the rotor's whole load: a two-mass drivetrain without gear.
+the transducer's torque is the rotor's whole load: a two-mass drivetrain without gear, or a chain
+whose rotor is tied to the rest only by the transducer's tendon (`three_mass`: the rotor equation
+then gives the rotor's own inertia, and the masses the believed model lumps with it are added
+back; the tendon's damping, d/k_tr times the torque's change, is left out).
 
-Elsewhere (a gear, a chain of masses, the transducer away from the tool) the rotor's load is not
-measured, but the circuit does not see it: the circuit equation alone, with k_m a third unknown
+Elsewhere (a gear, the transducer further down a chain) the rotor's load is not measured, but
+the circuit does not see it: the circuit equation alone, with k_m a third unknown
 (the back-emf of the rotor joint's speed, gear x k_m), gives k_m, R and L; J_m is left as
 believed (`CIRCUIT_FITTED`).
 """
@@ -87,12 +90,14 @@ def _least_squares(columns: np.ndarray, target: np.ndarray) -> tuple[np.ndarray,
 
 def fit_motor(history: np.ndarray, period_s: float, delay_samples: int, voltage_limit_V: float,
               damping_Nms_per_rad: float, window: int, load_measured: bool = True,
-              gear_ratio: float = 1.0) -> MotorFit | None:
+              gear_ratio: float = 1.0, lumped_inertia_kgm2: float = 0.0) -> MotorFit | None:
     """Fit J_m, k_m, R, L to `history` (one row per control sample: the measurement in
     MEASUREMENT_ORDER, then the voltage command in V) over windows of `window` samples; where
     the transducer's torque is not the rotor's whole load (not `load_measured`), k_m, R, L from
     the circuit alone (the motor speed measured on the rotor joint, after the actuator's
-    `gear_ratio`). None when there are fewer than four windows."""
+    `gear_ratio`). `lumped_inertia_kgm2`: what the model's J_m lumps beyond the rotor the
+    transducer loads, added to the fitted inertia. None when there are fewer than four
+    windows."""
     applied = applied_voltages(history[:, len(MEASUREMENT_ORDER)], delay_samples,
                                voltage_limit_V)
     starts = np.arange(delay_samples, history.shape[0] - window, window)
@@ -120,5 +125,6 @@ def fit_motor(history: np.ndarray, period_s: float, delay_samples: int, voltage_
     circuit, circuit_errors = _least_squares(  # [R, L]
         np.column_stack([over(charge), current[ends] - current[starts]]),
         over(volt_seconds) - torque_constant * over(angle))
+    rotor[0] += lumped_inertia_kgm2
     return MotorFit(tuple(float(v) for v in (*rotor, *circuit)),
                     tuple(float(e) for e in (*rotor_errors, *circuit_errors)))

@@ -723,13 +723,17 @@ class LQGController(KernelController):
 
     def _motor_fit(self, history: np.ndarray) -> tuple[MotorFit | None, str]:
         """The fit and, where it is not to be used, why not ('' where it is)."""
-        believed, period = self.context.plant, self.context.period_s
-        load_measured = not self.full_model and believed.gear_ratio == 1.0 and \
-            believed.transducer_at_tool
+        believed, period, chain = self.context.plant, self.context.period_s, self.context.chain
+        if self.full_model:
+            load_measured = chain.rotor_loaded_by_transducer
+            lumped = chain.lumped_inertia_kgm2
+        else:
+            load_measured, lumped = believed.transducer_at_tool, 0.0
         fit = fit_motor(history, period, self.context.delay_samples, believed.voltage_limit_V,
                         believed.rotor_damping_Nms_per_rad,
                         max(1, round(self.params.identify_window_s / period)),
-                        load_measured, believed.gear_ratio)
+                        load_measured and believed.gear_ratio == 1.0, believed.gear_ratio,
+                        lumped)
         if fit is None:
             return None, "not fitted: too few samples"
         ratios = fit.ratios(believed)
