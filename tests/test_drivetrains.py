@@ -284,7 +284,9 @@ def test_broken_drivetrain_gives_a_clear_error(case, tmp_path, capsys):
 # --- `jointsim check` and the shipped drivetrains --------------------------------------------
 
 def test_check_reports_the_default_bench_against_the_spec():
-    report = assess(DEFAULT)
+    # At 10 kHz the bound's programs are half as long as at 20 and the verdict is harder; the
+    # other figures do not depend on the rate.
+    report = assess(DEFAULT, ["run.control_rate_Hz=10000"])
     assert report.bench_inertia_kgm2 == pytest.approx(J_M, rel=1e-12)
     assert report.path_stiffness_Nm_per_rad == pytest.approx(K_S, rel=1e-12)
     assert report.stall_torque_Nm == pytest.approx(K_M * V_MAX / R)
