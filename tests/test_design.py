@@ -268,13 +268,14 @@ def test_a_parameter_that_is_zero_in_the_start_is_not_searched():
     start = LQGParams(tool_accel_decay_per_s=0.0, feedforward_jerk_psd=0.0, jump_sigma=0.0)
     names = design.searched_names(start)
     assert not {"tool_accel_decay_per_s", "feedforward_jerk_psd", "jump_sigma"} & set(names)
-    # The feedforward filter's own decay is searched where the start sets one.
-    unset = {"horizon_s", "feedforward_accel_decay_per_s"}
-    assert set(design.searched_names(LQGParams())) == set(design.SEARCHED) - unset
-    assert set(design.searched_names(PreviewParams())) == set(design.SEARCHED) - {
-        "feedforward_accel_decay_per_s"}
-    own = LQGParams(feedforward_accel_decay_per_s=300.0)
-    assert "feedforward_accel_decay_per_s" in design.searched_names(own)
+    # The feedforward filter's own decay and the braking anticipation are searched where the
+    # start sets them.
+    unset = {"feedforward_accel_decay_per_s", "anticipation_bias_Nm"}
+    assert set(design.searched_names(LQGParams())) == set(design.SEARCHED) - unset - {
+        "horizon_s"}
+    assert set(design.searched_names(PreviewParams())) == set(design.SEARCHED) - unset
+    own = LQGParams(feedforward_accel_decay_per_s=300.0, anticipation_bias_Nm=0.1)
+    assert unset <= set(design.searched_names(own))
     problem = design.Problem({}, {}, [], names)
     logs = np.array([math.log(getattr(start, name)) for name in names])
     assert problem.params(start, logs) == start

@@ -1,8 +1,9 @@
 """`jointsim design DRIVETRAIN.xml`: lqg (or preview) designed for a drivetrain, joint and timing.
 
 What `scripts/tune_controllers.py` did by hand for the default bench, automatically for any: the
-LQ weights, the estimator's tool and disturbance models, the kink smoothing and the tool-jump
-detector's threshold and precision, and preview's horizon (`SEARCHED`; `--controller preview`
+LQ weights, the estimator's tool and disturbance models, the kink smoothing, the tool-jump
+detector's threshold and precision, the braking anticipation's size where the start has one,
+and preview's horizon (`SEARCHED`; `--controller preview`
 designs preview, lqg with the LQ tracker's look along the law) are chosen to minimise the worst
 max torque error, max(R0, R1) in Nm (`--objective r1`: R1's alone, the study's requirement,
 where R0's stricter limit before snug would make the search give up R1), over a set of cases:
@@ -83,12 +84,13 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "kink_smoothing_rad": (1e-4, 0.1),
     "jump_sigma": (3.0, 30.0),
     "jump_precision_rad_s2": (100.0, 1e4),
+    "anticipation_bias_Nm": (1e-3, 1.0),
     "horizon_s": (5e-4, 2e-2),
 }
 """The parameters searched and the range (their units) each is kept in (`horizon_s`: preview's
 only). One that is 0 in the starting weights (a random-walk tool model, no feedforward filter
-of its own, no tool-jump detector, no preview) is a choice of structure, kept as it is
-(`searched_names`)."""
+of its own, no tool-jump detector, no braking anticipation, no preview) is a choice of
+structure, kept as it is (`searched_names`)."""
 DESIGNED = ("lqg", "preview")
 """The controllers `jointsim design` designs."""
 
