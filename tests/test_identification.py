@@ -33,13 +33,29 @@ THREE_MASS_SCENARIO = DRIVETRAINS.parent / "scenarios" / "three_mass_two_stage_h
 TEN_KHZ_DELAYED = ["run.control_rate_Hz=10000", "run.delay_samples=1", 'run.engine="exact"']
 
 
-def _bench_history(delay_samples: int, n: int = 3000, seed: int = 1) -> np.ndarray:
-    """Rows [t, i, theta, w, T, command] of a motor behind a spring to a tool that accelerates,
-    driven by random voltages held over each period (applied one period late with a delay):
-    the continuous equations by solve_ivp, then the default sensor noise on i and T."""
-    J, K, R, L = (TRUE[name] for name in FITTED)
+def _held_voltage_history(rhs, states: int, transducer_Nm, delay_samples: int, n: int,
+                          seed: int) -> np.ndarray:
+    """Rows [t, i, theta, w, T, command] of the bench `rhs(t, z, volts)` (z = [i, theta, w,
+    ...], from rest) driven by random voltages held over each period (applied one period late
+    with a delay): the continuous equations by solve_ivp, the transducer's torque
+    `transducer_Nm(t, z)`, then the default sensor noise on i and T."""
     rng = np.random.default_rng(seed)
     applied = 40.0 * rng.standard_normal(n) + np.linspace(0.0, 60.0, n)
+    z = [np.zeros(states)]
+    for k in range(n - 1):
+        z.append(scipy.integrate.solve_ivp(
+            rhs, (k * PERIOD_S, (k + 1) * PERIOD_S), z[-1], args=(applied[k],),
+            rtol=1e-10, atol=1e-12).y[:, -1])
+    z = np.array(z)
+    t = np.arange(n) * PERIOD_S
+    commands = np.concatenate([applied[delay_samples:], np.zeros(delay_samples)])
+    return np.column_stack([t, z[:, 0] + 0.05 * rng.standard_normal(n), z[:, 1], z[:, 2],
+                            transducer_Nm(t, z) + 0.05 * rng.standard_normal(n), commands])
+
+
+def _bench_history(delay_samples: int, n: int = 3000, seed: int = 1) -> np.ndarray:
+    """`_held_voltage_history` of a motor behind a spring to a tool that accelerates."""
+    J, K, R, L = (TRUE[name] for name in FITTED)
 
     def rhs(t, z, volts):
         i, theta, w = z
@@ -47,17 +63,10 @@ def _bench_history(delay_samples: int, n: int = 3000, seed: int = 1) -> np.ndarr
         return [(volts - R * i - K * w) / L, w,
                 (K * i - FRICTION_NMS * w - SPRING_NM_PER_RAD * twist) / J]
 
-    states = [np.zeros(3)]
-    for k in range(n - 1):
-        states.append(scipy.integrate.solve_ivp(
-            rhs, (k * PERIOD_S, (k + 1) * PERIOD_S), states[-1], args=(applied[k],),
-            rtol=1e-10, atol=1e-12).y[:, -1])
-    z = np.array(states)
-    t = np.arange(n) * PERIOD_S
-    torque = SPRING_NM_PER_RAD * (z[:, 1] - 30.0 * t**2)
-    commands = np.concatenate([applied[delay_samples:], np.zeros(delay_samples)])
-    return np.column_stack([t, z[:, 0] + 0.05 * rng.standard_normal(n), z[:, 1], z[:, 2],
-                            torque + 0.05 * rng.standard_normal(n), commands])
+    def spring_torque(t, z):
+        return SPRING_NM_PER_RAD * (z[:, 1] - 30.0 * t**2)
+
+    return _held_voltage_history(rhs, 3, spring_torque, delay_samples, n, seed)
 
 
 @pytest.mark.parametrize("delay", [0, 1])
@@ -86,13 +95,11 @@ def test_the_circuit_alone_gives_k_m_r_l_and_reads_the_speed_after_the_gear():
 
 
 def _chain_history(n: int = 3000, seed: int = 2) -> tuple[np.ndarray, float, float]:
-    """Rows as `_bench_history` of a rotor tied by a transducer (stiffness, damping) to a
-    flange that a spring ties to the accelerating tool, by solve_ivp; the transducer reads its
-    own stiffness x twist. Returns (history, the rotor's inertia, the flange's)."""
+    """`_held_voltage_history` (delay 1) of a rotor tied by a transducer (stiffness, damping)
+    to a flange that a spring ties to the accelerating tool; the transducer reads its own
+    stiffness x twist. Returns (history, the rotor's inertia, the flange's)."""
     J, K, R, L = (TRUE[name] for name in FITTED)
     J_f, k_tr, d_tr = 4e-4, 2e4, 0.5
-    rng = np.random.default_rng(seed)
-    applied = 40.0 * rng.standard_normal(n) + np.linspace(0.0, 60.0, n)
 
     def rhs(t, z, volts):
         i, theta, w, flange, w_f = z
@@ -101,18 +108,10 @@ def _chain_history(n: int = 3000, seed: int = 2) -> tuple[np.ndarray, float, flo
         return [(volts - R * i - K * w) / L, w, (K * i - FRICTION_NMS * w - coupling) / J,
                 w_f, (coupling - spring) / J_f]
 
-    states = [np.zeros(5)]
-    for k in range(n - 1):
-        states.append(scipy.integrate.solve_ivp(
-            rhs, (k * PERIOD_S, (k + 1) * PERIOD_S), states[-1], args=(applied[k],),
-            rtol=1e-10, atol=1e-12).y[:, -1])
-    z = np.array(states)
-    torque = k_tr * (z[:, 1] - z[:, 3])
-    commands = np.concatenate([applied[1:], np.zeros(1)])
-    history = np.column_stack([np.arange(n) * PERIOD_S, z[:, 0] + 0.05 * rng.standard_normal(n),
-                               z[:, 1], z[:, 2], torque + 0.05 * rng.standard_normal(n),
-                               commands])
-    return history, J, J_f
+    def transducer_torque(t, z):
+        return k_tr * (z[:, 1] - z[:, 3])
+
+    return _held_voltage_history(rhs, 5, transducer_torque, 1, n, seed), J, J_f
 
 
 def test_where_the_transducer_loads_the_rotor_the_fit_measures_it_and_adds_the_lumped_masses():

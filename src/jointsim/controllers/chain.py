@@ -89,14 +89,10 @@ class BenchChain:
         """Whether the transducer's torque is all the elastic torque on the rotor: its tendon
         is the only one at the rotor, whose angle it reads with coefficient 1 (the motor fit
         then measures J_m on the rotor equation)."""
-        stiffness = (np.array(self.stiffness_without_spring_Nm_per_rad)
-                     + self.nominal.spring_stiffness_Nm_per_rad
-                     * np.outer(self.spring_coefficients, self.spring_coefficients))
-        transducer = np.array(self.transducer_coefficients)
-        k_tr = (self.nominal.spring_stiffness_Nm_per_rad if self.transducer_is_spring
-                else self.transducer_stiffness_Nm_per_rad)
-        return bool(transducer[0] == 1.0 and np.allclose(
-            stiffness[0], k_tr * transducer, rtol=1e-9, atol=1e-9 * k_tr))
+        chain = self.model(self.nominal)
+        row = chain.transducer_row_Nm_per_rad
+        return bool(self.transducer_coefficients[0] == 1.0 and np.allclose(
+            chain.stiffness_Nm_per_rad[0], row, rtol=1e-9, atol=1e-9 * abs(row[0])))
 
     @property
     def lumped_inertia_kgm2(self) -> float:
