@@ -11,7 +11,7 @@ from jointsim import cli
 from jointsim.controllers import build_controller
 from jointsim.controllers.chain import BenchChain, bench_layout
 from jointsim.controllers.design import zoh
-from jointsim.controllers.lqg import LQGParams
+from jointsim.controllers.lqg import FIT_QUIETENED, LQGParams
 from jointsim.controllers.preview import PreviewParams
 from jointsim.io.runs import run_bench
 from jointsim.io.scenario import build_bench, load_scenario
@@ -268,13 +268,14 @@ def test_a_parameter_that_is_zero_in_the_start_is_not_searched():
     start = LQGParams(tool_accel_decay_per_s=0.0, feedforward_jerk_psd=0.0, jump_sigma=0.0)
     names = design.searched_names(start)
     assert not {"tool_accel_decay_per_s", "feedforward_jerk_psd", "jump_sigma"} & set(names)
-    # The feedforward filter's own decay and the braking anticipation are searched where the
-    # start sets them.
-    unset = {"feedforward_accel_decay_per_s", "anticipation_bias_Nm"}
+    # The feedforward filter's own decay, the braking anticipation and the filters after the
+    # motor fit are searched where the start sets them.
+    after_fit = {f"fitted_{name}": 1.0 for name in FIT_QUIETENED}
+    unset = {"feedforward_accel_decay_per_s", "anticipation_bias_Nm", *after_fit}
     assert set(design.searched_names(LQGParams())) == set(design.SEARCHED) - unset - {
         "horizon_s"}
     assert set(design.searched_names(PreviewParams())) == set(design.SEARCHED) - unset
-    own = LQGParams(feedforward_accel_decay_per_s=300.0, anticipation_bias_Nm=0.1)
+    own = LQGParams(feedforward_accel_decay_per_s=300.0, anticipation_bias_Nm=0.1, **after_fit)
     assert unset <= set(design.searched_names(own))
     problem = design.Problem({}, {}, [], names)
     logs = np.array([math.log(getattr(start, name)) for name in names])

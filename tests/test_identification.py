@@ -3,6 +3,7 @@ known parameters, and in the loop: lqg designed 10 % off recovers the plant's pa
 most of its accuracy, behind a gear the circuit alone gives k_m, R and L, on a chain whose rotor
 the transducer loads it measures J_m, and it is the same whatever the run's chunking."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from jointsim.controllers.identification import (
     applied_voltages,
     fit_motor,
 )
+from jointsim.controllers.lqg import FIT_QUIETENED
 from jointsim.engines.simulation import simulate
 from jointsim.io.runs import run_bench
 from jointsim.io.scenario import build_bench, load_scenario
@@ -136,8 +138,15 @@ def test_which_chains_have_their_rotor_loaded_by_the_transducer():
     assert three.lumped_inertia_kgm2 == pytest.approx(3e-4, rel=1e-9)
 
 
+def _without_fitted_filters(scenario):
+    """The scenario with its lqg filters the same before and after the motor fit."""
+    params = replace(scenario.controller_params,
+                     **{f"fitted_{name}": None for name in FIT_QUIETENED})
+    return replace(scenario, controller_params=params)
+
+
 def test_on_three_mass_the_fit_finds_j_m_and_the_corner_runs_as_the_nominal_design():
-    """lqg on three_mass (its scenario's design on the full chain) at 10 kHz with the delay,
+    """lqg on three_mass (its scenario: the design on the full chain, 20 kHz, delay 1)
     designed with J_m 10 % low: the fit measures the lumped J_m within 2 %, and the run then
     scores as the design on the true parameters does, where without the fit it is 0.1 Nm
     worse."""
@@ -147,7 +156,7 @@ def test_on_three_mass_the_fit_finds_j_m_and_the_corner_runs_as_the_nominal_desi
     for label, identify_s, factors in (("nominal", 0.05, {}), ("fixed", 0.0, corner),
                                        ("fitted", 0.05, corner)):
         scenario = load_scenario(THREE_MASS_SCENARIO, overrides=[
-            *TEN_KHZ_DELAYED, f"controller.lqg.identify_s={identify_s}"])
+            'run.engine="exact"', f"controller.lqg.identify_s={identify_s}"])
         bench = build_bench(scenario)
         truth = bench.drivetrain.parameters()
         if factors:
@@ -246,3 +255,44 @@ def test_a_fit_that_confirms_the_design_keeps_it():
                                                             "controller.lqg.identify_s=0"])))
     assert kept.extra["adaptation"]["identification"].startswith("confirmed")
     np.testing.assert_array_equal(kept.fine["spring_torque_Nm"], without.fine["spring_torque_Nm"])
+
+
+QUIET = {"voltage_psd": 0.03, "disturbance_psd": 30.0, "jump_filter_voltage_psd": 1e-3,
+         "jump_filter_disturbance_psd": 30.0}
+"""Filters that hardly allow for a model error: three_mass's torque seen sooner (README: lqg's
+motor fit, filters of the fitted motor)."""
+
+
+def _three_mass_corner(**params) -> dict:
+    """three_mass (its scenario, 20 kHz, delay 1) designed with J_m 10 % low and R 10 % high,
+    with the scenario's lqg parameters changed to `params`."""
+    scenario = _without_fitted_filters(
+        load_scenario(THREE_MASS_SCENARIO, overrides=['run.engine="exact"']))
+    scenario = replace(scenario, controller_params=replace(scenario.controller_params, **params))
+    bench = build_bench(scenario)
+    redesign(bench, scenario.controller, scenario.controller_params,
+             {"rotor_inertia_kgm2": 0.9, "resistance_ohm": 1.1})
+    return run_bench(scenario, bench).metrics
+
+
+def test_quiet_filters_need_the_fit_and_then_see_the_chains_torque_sooner():
+    """Quiet filters from the start do not survive the corner; switched in after the fit they
+    do, and the error after snug is then smaller than with the design's filters throughout."""
+    design = _three_mass_corner()
+    after_fit = _three_mass_corner(**{f"fitted_{name}": value for name, value in QUIET.items()})
+    throughout = _three_mass_corner(**QUIET)
+    assert design["status"] == after_fit["status"] == "completed"
+    assert after_fit["identification"] == "applied"
+    assert after_fit["max_torque_error_after_snug_Nm"] < \
+        design["max_torque_error_after_snug_Nm"] - 0.05
+    assert throughout["status"] != "completed" or \
+        throughout["max_torque_error_after_snug_Nm"] > 2.0
+
+
+def test_fitted_filters_apply_the_fit_even_where_it_confirms_the_belief():
+    """Quiet filters need the measured motor: a fit within the deadband is applied with them
+    (and kept without them, test_a_fit_that_confirms_the_design_keeps_it)."""
+    scenario = load_scenario(overrides=[*TEN_KHZ_DELAYED, "controller.lqg.fitted_voltage_psd=1"])
+    assert scenario.controller_params.after_fit().voltage_psd == 1.0
+    trace = simulate(build_bench(scenario))
+    assert trace.extra["adaptation"]["identification"] == "confirmed the believed model: applied"

@@ -227,6 +227,36 @@ class LQGParams:
     identify_deadband: float = param(0.03, lo=0.0, hi=1.0,
                                      doc="the motor fit redesigns only where a parameter is "
                                          "off the believed one by more than this (relative)")
+    fitted_voltage_psd: float | None = param(
+        None, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10, kind=float,
+        doc="voltage_psd once the motor fit has measured the motor (None: unchanged); any "
+            "fitted_* set makes the fit redesign even within identify_deadband")
+    fitted_disturbance_psd: float | None = param(
+        None, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20, kind=float,
+        doc="disturbance_psd once the motor fit has measured the motor (None: unchanged)")
+    fitted_jump_filter_voltage_psd: float | None = param(
+        None, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10, kind=float,
+        doc="jump_filter_voltage_psd once the motor fit has measured the motor (None: "
+            "unchanged)")
+    fitted_jump_filter_disturbance_psd: float | None = param(
+        None, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20, kind=float,
+        doc="jump_filter_disturbance_psd once the motor fit has measured the motor (None: "
+            "unchanged)")
+
+    def after_fit(self) -> LQGParams | None:
+        """These parameters with the fitted_* densities in place of the model-error densities
+        they stand for; None where no fitted_* is set."""
+        changes = {name: value for name in FIT_QUIETENED
+                   if (value := getattr(self, f"fitted_{name}")) is not None}
+        return replace(self, **changes) if changes else None
+
+
+FIT_QUIETENED = ("voltage_psd", "disturbance_psd", "jump_filter_voltage_psd",
+                 "jump_filter_disturbance_psd")
+"""The estimators' densities that stand for the motor's model error (a voltage error on the
+circuit, a torque disturbance on the rotor): once the motor fit has measured J_m, k_m, R and L,
+that error is the fit's, and quieter filters (`LQGParams.fitted_*`) see the chain's torque
+sooner. Before the fit they would not survive a +-10 % model error (README: lqg's motor fit)."""
 
 
 @dataclass(frozen=True)
@@ -711,13 +741,16 @@ class LQGController(KernelController):
                                     for name, value in fit.as_parameters().items()})
         if refusal:
             return None
+        after_fit = self.params.after_fit()
         if all(abs(ratio - 1.0) <= self.params.identify_deadband
                for ratio in fit.ratios(context.plant).values()):
-            self.adaptation["identification"] = "confirmed the believed model: kept"
-            return None
+            if after_fit is None:
+                self.adaptation["identification"] = "confirmed the believed model: kept"
+                return None
+            self.adaptation["identification"] = "confirmed the believed model: applied"
         fitted = replace(context, plant=replace(context.plant, **fit.as_parameters()))
         with single_blas_thread():
-            params = type(self)(fitted, self.params).kernel_params
+            params = type(self)(fitted, after_fit or self.params).kernel_params
         self.use_params(params)
         return params
 

@@ -85,12 +85,17 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "jump_sigma": (3.0, 30.0),
     "jump_precision_rad_s2": (100.0, 1e4),
     "anticipation_bias_Nm": (1e-3, 1.0),
+    "fitted_voltage_psd": (1e-4, 1e6),
+    "fitted_disturbance_psd": (1e-2, 1e8),
+    "fitted_jump_filter_voltage_psd": (1e-5, 1e6),
+    "fitted_jump_filter_disturbance_psd": (1e-2, 1e8),
     "horizon_s": (5e-4, 2e-2),
 }
 """The parameters searched and the range (their units) each is kept in (`horizon_s`: preview's
 only). One that is 0 in the starting weights (a random-walk tool model, no feedforward filter
-of its own, no tool-jump detector, no braking anticipation, no preview) is a choice of
-structure, kept as it is (`searched_names`)."""
+of its own, no tool-jump detector, no braking anticipation, no preview) or not set (no
+filters of their own after the motor fit) is a choice of structure, kept as it is
+(`searched_names`)."""
 DESIGNED = ("lqg", "preview")
 """The controllers `jointsim design` designs."""
 
