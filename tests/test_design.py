@@ -299,7 +299,8 @@ def test_design_preview_writes_a_scenario_that_runs_the_designed_preview(tmp_pat
     report = json.loads((out / "design.json").read_text())
     assert report["controller"] == "preview" and "horizon_s" in report["searched"]
     assert report["objective"] == "R1"
-    assert all(row["score_Nm"] == row["R1_Nm"] for row in report["designed_rows"])
+    assert all(row["score_Nm"] == row["R1_Nm"] for row in report["designed_rows"]
+               if not row.get("guard"))
     assert report["designed"]["horizon_s"] > 0.0 and report["bounds"] == []
     written = tomllib.loads((out / "scenario.toml").read_text())
     assert written["controller"]["name"] == "preview"
@@ -441,3 +442,20 @@ def test_the_shipped_stiffest_design_meets_r0_and_r1_on_seeds_it_never_saw():
         scenario = load_scenario(path, [f"run.seed={seed}", 'run.engine="exact"'])
         metrics = run_bench(scenario, build_bench(scenario)).metrics
         assert metrics["R0_pass"] and metrics["R1_pass"], seed
+
+
+def test_a_candidate_whose_torque_step_diverges_fails_the_design():
+    """error_limit_Nm = 60 leaves a tightening as it is (its errors stay below the 5 Nm clamp)
+    but lets the 50 Nm torque step of `jointsim evaluate` run away: the guard case fails that
+    candidate, and a guard that passes does not enter the figure."""
+    start = load_scenario(overrides=['run.engine="exact"']).controller_params
+    problem, _ = design.build_problem(MODELS / "scenarios" / "two_stage_hard.toml", [], 1, 0,
+                                      start, (), lambda text: None, ("scenario",), "lqg", "r1",
+                                      "tail")
+    clamped = design.evaluate(problem, start)
+    unclamped = design.evaluate(problem, replace(start, error_limit_Nm=60.0))
+    assert [row["status"] for row in clamped] == ["completed", "completed"]
+    assert unclamped[0]["R1_Nm"] == pytest.approx(clamped[0]["R1_Nm"], abs=1e-9)
+    assert unclamped[1]["guard"] and unclamped[1]["status"] == "diverged"
+    assert design.figure(clamped, "tail") == clamped[0]["score_Nm"]
+    assert design.figure(unclamped, "tail") >= design.FAILED_SCORE_NM

@@ -32,7 +32,8 @@ the profile) sooner: noise-free it covers half of the default slow-down in 0.27 
 estimator's own in 0.5 ms. On the default bench (`jointsim evaluate`, worst of
 noise seeds and model-error corners, before or after snug) at 10 kHz with the delay the worst
 error falls from 0.77 to 0.73 Nm, at 20 kHz from 0.55 to 0.46 Nm (with the disturbance density
-of 1e2 it had then; README: lqg's feedforward filter, also for the choice of its jerk density).
+of 1e2 it had then; controllers/README.md: lqg's feedforward filter, also for the choice of
+its jerk density).
 
 No linear filter tells a jump from noise within a fraction of a millisecond, so a third one,
 the tool-jump detector (`controllers/jumps.py`, `jump_*` parameters; `jump_sigma = 0` turns it
@@ -116,9 +117,9 @@ class LQGParams:
     rest physical: the bench's sensor noise, a 5 Nm error clamp, a 10 mrad kink blend); the
     feedforward filter's jerk density and the disturbance's density from scans of the
     evaluation matrix (hard and soft joint, 10 and 20 kHz, delay 0 and 1, noise seeds and
-    model-error corners; README: lqg's feedforward filter); the tool-jump detector's threshold,
-    precision and first fraction from scans at 10 kHz with the delay (5 seeds, 16 corners) and
-    at 20 kHz (README: lqg's tool-jump detector)."""
+    model-error corners; controllers/README.md: lqg's feedforward filter); the tool-jump
+    detector's threshold, precision and first fraction from scans at 10 kHz with the delay (5
+    seeds, 16 corners) and at 20 kHz (controllers/README.md: lqg's tool-jump detector)."""
 
     weight_current_A: float = param(10.0, unit="A", lo=0.0, lo_open=True, hi=1e6,
                                     doc="LQ: tolerated current tracking error")
@@ -198,8 +199,8 @@ class LQGParams:
                                         doc="while the tool turns at a steady speed, track "
                                             "this much below the law, since the next jump of "
                                             "a turning tool is a braking one, which drives the "
-                                            "error up (0: off; README: lqg's braking "
-                                            "anticipation)")
+                                            "error up (0: off; controllers/README.md: lqg's "
+                                            "braking anticipation)")
     anticipation_hold_s: float = param(1e-3, unit="s", lo=0.0, hi=1.0,
                                        doc="braking anticipation: how long the tool's phase "
                                            "(steady or not) must last before the bias moves")
@@ -256,7 +257,8 @@ FIT_QUIETENED = ("voltage_psd", "disturbance_psd", "jump_filter_voltage_psd",
 """The estimators' densities that stand for the motor's model error (a voltage error on the
 circuit, a torque disturbance on the rotor): once the motor fit has measured J_m, k_m, R and L,
 that error is the fit's, and quieter filters (`LQGParams.fitted_*`) see the chain's torque
-sooner. Before the fit they would not survive a +-10 % model error (README: lqg's motor fit)."""
+sooner. Before the fit they would not survive a +-10 % model error (controllers/README.md:
+filters of the fitted motor)."""
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,10 @@ where R0's stricter limit before snug would make the search give up R1), over a 
 - model error: the controller designed with J_m, R, L, k_m off by +-10 % (the evaluation's
   corners), on the scenario's profile. All 16 are run with the starting weights and the
   `corners` worst are kept in the search; at the end the FINALISTS best candidates are run on
-  every case and every corner, and the best of them (or the start, if none beats it) wins.
+  every case and every corner, and the best of them (or the start, if none beats it) wins;
+- the torque step of `jointsim evaluate` (tool held still, 0 -> 50 Nm), a guard: it does not
+  enter the figure unless it diverges or fails, and then fails the candidate, so that no
+  design diverges anywhere in the evaluation.
 
 The search is Nelder-Mead (scipy, derivative-free) in the logarithms of the searched values,
 from the scenario's own [controller.<name>] (the defaults unless given), within `evaluations`
@@ -46,7 +49,7 @@ from jointsim.controllers import CONTROLLERS, build_controller
 from jointsim.controllers.lqg import LQGParams
 from jointsim.engines.simulation import Bench
 from jointsim.errors import EXIT_OK, DesignError, JointsimError, OutputError, ScenarioError
-from jointsim.io.runs import check_creatable, run_bench
+from jointsim.io.runs import check_creatable, run_bench, simulate_on_engine
 from jointsim.io.scenario import (
     Scenario,
     build_bench,
@@ -58,7 +61,13 @@ from jointsim.io.scenario import (
 )
 from jointsim.params import to_mapping
 from jointsim.physics.sensors import SensorModel
-from jointsim.studies.evaluation import CORNERS, corner_factors, corner_label
+from jointsim.studies.evaluation import (
+    CORNERS,
+    StepSettings,
+    corner_factors,
+    corner_label,
+    torque_step_bench,
+)
 
 PROFILES: dict[str, tuple[str, ...]] = {
     "scenario": (),
@@ -126,7 +135,14 @@ class DesignCase:
 
     @property
     def label(self) -> str:
+        if self.profile == TORQUE_STEP:
+            step = StepSettings()
+            return f"{TORQUE_STEP} {step.from_Nm:g} -> {step.to_Nm:g} Nm, tool held still"
         return f"{self.profile}, {self.corner or f'seed {self.seed}'}"
+
+
+TORQUE_STEP = "torque step"
+"""The guard case's profile: `jointsim evaluate`'s torque step on the scenario's bench."""
 
 
 @dataclass
@@ -175,16 +191,23 @@ def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Seque
 def run_case(problem: Problem, params: LQGParams, case: DesignCase,
              designs: dict[str, Any]) -> dict[str, Any]:
     """The metrics of one case with `params` (designs: the controllers made so far for these
-    params, by corner)."""
-    scenario, bench = problem.scenarios[case.profile], problem.benches[case.profile]
-    if case.corner not in designs:
+    params, by corner; the torque step's under its profile's name)."""
+    scenario, bench = problem.scenarios["scenario"], problem.benches[case.profile]
+    key = case.profile if case.profile == TORQUE_STEP else case.corner
+    if key not in designs:
         context = bench.controller.context
         if case.corner:
             context = replace(context, plant=context.plant.scaled(**corner_factors(case.corner)))
-        designs[case.corner] = build_controller(problem.controller, params, context)
+        designs[key] = build_controller(problem.controller, params, context)
     sensors = SensorModel(scenario.sensors, np.random.default_rng(case.seed))
-    run = replace(bench, controller=designs[case.corner], sensors=sensors)
-    metrics = run_bench(scenario, run).metrics
+    run = replace(bench, controller=designs[key], sensors=sensors)
+    if case.profile == TORQUE_STEP:
+        trace = simulate_on_engine(run)
+        metrics = {"status": trace.status, "sim_time_s": trace.sim_time_s,
+                   "max_torque_error_after_snug_Nm": math.nan,
+                   "max_torque_error_before_snug_Nm": math.nan}
+    else:
+        metrics = run_bench(problem.scenarios[case.profile], run).metrics
     if metrics["status"] == "interrupted":  # Ctrl-C or SIGTERM ends the design, not the run
         raise KeyboardInterrupt
     return metrics
@@ -229,6 +252,10 @@ def evaluate(problem: Problem, params: LQGParams, cases: Sequence[DesignCase] | 
                      "saturation": metrics.get("voltage_saturation_fraction", math.nan),
                      "score_Nm": score(metrics, problem.benches[case.profile].profile.duration_s,
                                        problem.objective, problem.max_saturation)})
+        if case.profile == TORQUE_STEP:
+            rows[-1]["guard"] = True
+            if metrics["status"] == "completed":
+                rows[-1]["score_Nm"] = 0.0
     return rows
 
 
@@ -238,11 +265,15 @@ def worst(rows: Sequence[dict[str, Any]]) -> float:
 
 def figure(rows: Sequence[dict[str, Any]], statistic: str = "worst") -> float:
     """A design's figure over its cases' rows (Nm; STATISTICS): the worst score, or the mean
-    of the worst TAIL_FRACTION of the scores."""
+    of the worst TAIL_FRACTION of the scores; a guard (the torque step) that failed is the
+    figure where its score is higher, one that passed (score 0) is not counted."""
+    cases = [row for row in rows if not row.get("guard")]
+    failed = [row["score_Nm"] for row in rows if row.get("guard")]
     if statistic == "worst":
-        return worst(rows)
-    scores = sorted((row["score_Nm"] for row in rows), reverse=True)
-    return float(np.mean(scores[:max(1, math.ceil(TAIL_FRACTION * len(scores)))]))
+        return max([worst(cases), *failed])
+    scores = sorted((row["score_Nm"] for row in cases), reverse=True)
+    tail = float(np.mean(scores[:max(1, math.ceil(TAIL_FRACTION * len(scores)))]))
+    return max([tail, *failed])
 
 
 def nelder_mead(objective: Callable[[np.ndarray], float], start: np.ndarray,
@@ -410,8 +441,10 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
                 if name == "scenario" or _drivable(source, user, name, report)]
     scenarios = profile_scenarios(source, user, engine, profiles)
     benches = {name: build_bench(s) for name, s in scenarios.items()}
+    benches[TORQUE_STEP] = torque_step_bench(scenarios["scenario"], StepSettings())
     seed = probe.run.seed
     cases = [DesignCase(profile, s) for profile in profiles for s in range(seeds)]
+    cases.append(DesignCase(TORQUE_STEP, seed))
     everything = [DesignCase("scenario", seed, corner_label(c)) for c in CORNERS]
     problem = Problem(scenarios, benches, cases, tuple(searched), controller, objective,
                       statistic, max_saturation)
