@@ -459,3 +459,12 @@ def test_a_candidate_whose_torque_step_diverges_fails_the_design():
     assert unclamped[1]["guard"] and unclamped[1]["status"] == "diverged"
     assert design.figure(clamped, "tail") == clamped[0]["score_Nm"]
     assert design.figure(unclamped, "tail") >= design.FAILED_SCORE_NM
+
+
+def test_design_runs_where_the_scenario_can_run():
+    """The exact engine for a linear bench with the ideal speed source; MuJoCo where the tool is
+    a nutrunner, whose drive limits the exact engine cannot simulate."""
+    scenarios = MODELS / "scenarios"
+    assert design._engine_for(load_scenario(scenarios / "two_stage_hard.toml")) == "exact"
+    nutrunner = load_scenario(scenarios / "nutrunner_two_stage_hard.toml")
+    assert design._engine_for(nutrunner) == "mujoco"

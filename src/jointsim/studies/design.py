@@ -22,10 +22,10 @@ where R0's stricter limit before snug would make the search give up R1), over a 
 The search is Nelder-Mead (scipy, derivative-free) in the logarithms of the searched values,
 from the scenario's own [controller.<name>] (the defaults unless given), within `evaluations`
 designs; each design is one full run per case on the exact engine (`run.engine = "exact"`) when
-the drivetrain is linear, otherwise on MuJoCo. A case that diverges or fails scores
-FAILED_SCORE_NM or more (more the earlier it stops). The winner is then run on MuJoCo (the
-scenario's profile, seed 0) and the physical bound (`studies/bound.py`, with and without
-anticipation) is printed beside it.
+the drivetrain is linear and the tool is not a nutrunner, otherwise on MuJoCo. A case that
+diverges or fails scores FAILED_SCORE_NM or more (more the earlier it stops). The winner is then
+run on MuJoCo (the scenario's profile, seed 0) and the physical bound (`studies/bound.py`, with
+and without anticipation) is printed beside it.
 
 Output folder: `scenario.toml` (the scenario with the designed [controller.<name>]; `jointsim run
 DIR/scenario.toml` runs it), `design.json` (every case's errors for the start and the winner,
@@ -408,11 +408,14 @@ def _held_out_report(checks: dict[str, HeldOut], count: int) -> dict[str, Any]:
     return report
 
 
-def _engine_for(path: Path) -> str:
+def _engine_for(scenario: Scenario) -> str:
+    """The exact engine where it can run the scenario: a linear drivetrain and no dynamic
+    tool (a nutrunner's drive limits are not linear)."""
     from jointsim.physics.drivetrain import load_drivetrain
     from jointsim.physics.linearise import linearity
 
-    return "exact" if linearity(load_drivetrain(path)).linear else "mujoco"
+    linear = linearity(load_drivetrain(scenario.drivetrain)).linear
+    return "exact" if linear and scenario.tool.kind != "nutrunner" else "mujoco"
 
 
 def _drivable(source: Path, user: Sequence, profile: str, report: Callable[[str], None]
@@ -436,7 +439,7 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
                   max_saturation: float = 1.0) -> tuple[Problem, list[dict[str, Any]]]:
     """The problem, with the `corners` worst corners of the start kept (and their rows)."""
     probe = load_scenario(source, list(user))
-    engine = _engine_for(probe.drivetrain)
+    engine = _engine_for(probe)
     profiles = [name for name in dict.fromkeys(["scenario", *profiles])  # the scenario's always
                 if name == "scenario" or _drivable(source, user, name, report)]
     scenarios = profile_scenarios(source, user, engine, profiles)
