@@ -109,6 +109,13 @@ from jointsim.joints.laws import law_torque
 from jointsim.params import param
 
 
+def after_fit_param(replaced: str, unit: str, hi: float, note: str = "") -> float | None:
+    """A density that replaces `replaced` once the motor fit has measured the motor."""
+    return param(None, unit=unit, lo=0.0, lo_open=True, hi=hi, kind=float,
+                 doc=f"{replaced} once the motor fit has measured the motor (None: "
+                     f"unchanged){note}")
+
+
 @dataclass(frozen=True)
 class LQGParams:
     """The `[controller.lqg]` section: LQ weights as tolerated errors, estimator noise levels.
@@ -228,21 +235,15 @@ class LQGParams:
     identify_deadband: float = param(0.03, lo=0.0, hi=1.0,
                                      doc="the motor fit redesigns only where a parameter is "
                                          "off the believed one by more than this (relative)")
-    fitted_voltage_psd: float | None = param(
-        None, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10, kind=float,
-        doc="voltage_psd once the motor fit has measured the motor (None: unchanged); any "
-            "fitted_* set makes the fit redesign even within identify_deadband")
-    fitted_disturbance_psd: float | None = param(
-        None, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20, kind=float,
-        doc="disturbance_psd once the motor fit has measured the motor (None: unchanged)")
-    fitted_jump_filter_voltage_psd: float | None = param(
-        None, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10, kind=float,
-        doc="jump_filter_voltage_psd once the motor fit has measured the motor (None: "
-            "unchanged)")
-    fitted_jump_filter_disturbance_psd: float | None = param(
-        None, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20, kind=float,
-        doc="jump_filter_disturbance_psd once the motor fit has measured the motor (None: "
-            "unchanged)")
+    fitted_voltage_psd: float | None = after_fit_param(
+        "voltage_psd", "V^2/Hz", 1e10, "; any fitted_* set makes the fit redesign even within "
+                                       "identify_deadband")
+    fitted_disturbance_psd: float | None = after_fit_param("disturbance_psd", "(Nm/s)^2/Hz",
+                                                           1e20)
+    fitted_jump_filter_voltage_psd: float | None = after_fit_param("jump_filter_voltage_psd",
+                                                                   "V^2/Hz", 1e10)
+    fitted_jump_filter_disturbance_psd: float | None = after_fit_param(
+        "jump_filter_disturbance_psd", "(Nm/s)^2/Hz", 1e20)
 
     def after_fit(self) -> LQGParams | None:
         """These parameters with the fitted_* densities in place of the model-error densities
