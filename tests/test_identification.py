@@ -138,13 +138,6 @@ def test_which_chains_have_their_rotor_loaded_by_the_transducer():
     assert three.lumped_inertia_kgm2 == pytest.approx(3e-4, rel=1e-9)
 
 
-def _without_fitted_filters(scenario):
-    """The scenario with its lqg filters the same before and after the motor fit."""
-    params = replace(scenario.controller_params,
-                     **{f"fitted_{name}": None for name in FIT_QUIETENED})
-    return replace(scenario, controller_params=params)
-
-
 def test_on_three_mass_the_fit_finds_j_m_and_the_corner_runs_as_the_nominal_design():
     """lqg on three_mass (its scenario: the design on the full chain, 20 kHz, delay 1)
     designed with J_m 10 % low: the fit measures the lumped J_m within 2 %, and the run then
@@ -259,16 +252,18 @@ def test_a_fit_that_confirms_the_design_keeps_it():
 
 QUIET = {"voltage_psd": 0.03, "disturbance_psd": 30.0, "jump_filter_voltage_psd": 1e-3,
          "jump_filter_disturbance_psd": 30.0}
-"""Filters that hardly allow for a model error: three_mass's torque seen sooner (README: lqg's
-motor fit, filters of the fitted motor)."""
+"""Filters that hardly allow for a model error: three_mass's torque seen sooner
+(controllers/README.md: filters of the fitted motor)."""
 
 
 def _three_mass_corner(**params) -> dict:
     """three_mass (its scenario, 20 kHz, delay 1) designed with J_m 10 % low and R 10 % high,
-    with the scenario's lqg parameters changed to `params`."""
-    scenario = _without_fitted_filters(
-        load_scenario(THREE_MASS_SCENARIO, overrides=['run.engine="exact"']))
-    scenario = replace(scenario, controller_params=replace(scenario.controller_params, **params))
+    with the scenario's lqg parameters changed to `params` (its filters of the fitted motor
+    unset unless given)."""
+    scenario = load_scenario(THREE_MASS_SCENARIO, overrides=['run.engine="exact"'])
+    unset = {f"fitted_{name}": None for name in FIT_QUIETENED}
+    scenario = replace(scenario, controller_params=replace(scenario.controller_params,
+                                                           **{**unset, **params}))
     bench = build_bench(scenario)
     redesign(bench, scenario.controller, scenario.controller_params,
              {"rotor_inertia_kgm2": 0.9, "resistance_ohm": 1.1})

@@ -191,8 +191,9 @@ def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Seque
 def run_case(problem: Problem, params: LQGParams, case: DesignCase,
              designs: dict[str, Any]) -> dict[str, Any]:
     """The metrics of one case with `params` (designs: the controllers made so far for these
-    params, by corner; the torque step's under its profile's name)."""
-    scenario, bench = problem.scenarios["scenario"], problem.benches[case.profile]
+    params, by corner; the torque step's under its profile's name, on the scenario's own)."""
+    scenario = problem.scenarios.get(case.profile, problem.scenarios["scenario"])
+    bench = problem.benches[case.profile]
     key = case.profile if case.profile == TORQUE_STEP else case.corner
     if key not in designs:
         context = bench.controller.context
@@ -207,7 +208,7 @@ def run_case(problem: Problem, params: LQGParams, case: DesignCase,
                    "max_torque_error_after_snug_Nm": math.nan,
                    "max_torque_error_before_snug_Nm": math.nan}
     else:
-        metrics = run_bench(problem.scenarios[case.profile], run).metrics
+        metrics = run_bench(scenario, run).metrics
     if metrics["status"] == "interrupted":  # Ctrl-C or SIGTERM ends the design, not the run
         raise KeyboardInterrupt
     return metrics
