@@ -221,3 +221,19 @@ def test_the_torque_step_runs_on_the_scenarios_engine(monkeypatch):
                            ("overshoot_pct", 1e-3), ("final_error_Nm", 1e-3)):
         assert abs(steps["exact"][key] - steps["mujoco"][key]) <= tolerance, key
     assert 0.0 < steps["exact"]["rise_time_s"] < 0.01
+
+
+def test_the_torque_step_holds_a_nutrunner_scenarios_tool_on_either_engine():
+    """A nutrunner's drive is not linear, but the step holds the tool still, so the exact
+    engine runs the nutrunner scenario's step and gives MuJoCo's response."""
+    from jointsim.studies.evaluation import StepSettings, run_torque_step
+
+    path = MODELS_DIR / "scenarios" / "nutrunner_two_stage_hard.toml"
+    steps = {engine: run_torque_step(load_scenario(path, [f'run.engine="{engine}"',
+                                                          "sensors.noise=false"]),
+                                     StepSettings(duration_s=0.02))
+             for engine in ("mujoco", "exact")}
+    assert all(step["status"] == "completed" for step in steps.values())
+    for key, tolerance in (("rise_time_s", 2e-5), ("settling_time_s", 2e-5),
+                           ("overshoot_pct", 1e-3), ("final_error_Nm", 1e-3)):
+        assert abs(steps["exact"][key] - steps["mujoco"][key]) <= tolerance, key

@@ -403,14 +403,16 @@ def step_response(time_s: np.ndarray, torque_Nm: np.ndarray, settings: StepSetti
 
 def torque_step_bench(scenario: Scenario, settings: StepSettings) -> Bench:
     """The scenario's drivetrain, controller, sensors and timing with the tool held still and
-    the reference torque stepped."""
-    bench = build_bench(scenario)
+    the reference torque stepped. The scenario's tool, whatever it is, becomes the held speed
+    source: a nutrunner's reaction never comes into it, so every engine can run the step."""
+    held = replace(scenario, tool=replace(scenario.tool, kind="profile", program=None,
+                                          model=None))
+    bench = build_bench(held)
     law = ConstantLaw(settings.from_Nm)
     context = replace(bench.controller.context, law=law, torque_schedule=_Step(settings))
     bench.controller = build_controller(scenario.controller, scenario.controller_params, context)
     bench.law = law
     bench.profile = SpeedProfile([("hold", settings.duration_s, 0.0, 0.0)])
-    bench.tool = bench.nutrunner = None  # held still, whatever tool the scenario has
     size = abs(settings.to_Nm - settings.from_Nm)
     bench.run = replace(bench.run, divergence_error_Nm=max(bench.run.divergence_error_Nm,
                                                            2.0 * size))
