@@ -271,11 +271,13 @@ def test_a_parameter_that_is_zero_in_the_start_is_not_searched():
     # The feedforward filter's own decay, the braking anticipation and the filters after the
     # motor fit are searched where the start sets them.
     after_fit = {f"fitted_{name}": 1.0 for name in FIT_QUIETENED}
-    unset = {"feedforward_accel_decay_per_s", "anticipation_bias_Nm", *after_fit}
+    unset = {"feedforward_accel_decay_per_s", "anticipation_bias_Nm",
+             "anticipation_speed_bias_Nms_per_rad", *after_fit}
     assert set(design.searched_names(LQGParams())) == set(design.SEARCHED) - unset - {
         "horizon_s"}
     assert set(design.searched_names(PreviewParams())) == set(design.SEARCHED) - unset
-    own = LQGParams(feedforward_accel_decay_per_s=300.0, anticipation_bias_Nm=0.1, **after_fit)
+    own = LQGParams(feedforward_accel_decay_per_s=300.0, anticipation_bias_Nm=0.1,
+                    anticipation_speed_bias_Nms_per_rad=1e-3, **after_fit)
     assert unset <= set(design.searched_names(own))
     problem = design.Problem({}, {}, [], names)
     logs = np.array([math.log(getattr(start, name)) for name in names])

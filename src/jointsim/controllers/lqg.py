@@ -208,6 +208,11 @@ class LQGParams:
                                             "a turning tool is a braking one, which drives the "
                                             "error up (0: off; controllers/README.md: lqg's "
                                             "braking anticipation)")
+    anticipation_speed_bias_Nms_per_rad: float = param(
+        0.0, unit="Nm s/rad", lo=0.0, hi=10.0,
+        doc="braking anticipation: the offset grows by this much per rad/s of the estimated "
+            "tool speed, since a faster tool's slow-down is usually the harder braking (0: "
+            "the same offset at every speed)")
     anticipation_hold_s: float = param(1e-3, unit="s", lo=0.0, hi=1.0,
                                        doc="braking anticipation: how long the tool's phase "
                                            "(steady or not) must last before the bias moves")
@@ -416,7 +421,7 @@ def preview_gains(problem: LQProblem, weight_torque_Nm: float, steps: int) -> np
 # the feedforward filter's estimate (n_x), the jump detector's memory, the braking
 # anticipation's memory (the last ANTICIPATION_MEMORY)].
 _STATES, _OTHERS, _SEPARATE, _TRANSDUCER_INERTIA, _GAIN = 11, 12, 13, 14, 15
-ANTICIPATION_SIZE, ANTICIPATION_MEMORY = 5, 3
+ANTICIPATION_SIZE, ANTICIPATION_MEMORY = 6, 3
 TOOL_ACCEL = 5  # BENCH_STATES' tool acceleration
 
 
@@ -471,22 +476,26 @@ def _predict(filter_form: np.ndarray, feedforward_form: np.ndarray, jump_params:
 def anticipation_bias(block: np.ndarray, memory: np.ndarray, speed_rad_s: float,
                       accel_rad_s2: float, period_s: float) -> float:
     """The braking anticipation's reference offset (Nm) this sample, from the estimated tool
-    speed and acceleration: -size while the tool turns at a steady speed, 0 while it stands,
-    brakes or speeds up; it moves towards that target at size per ramp once the target has
-    held for hold seconds (so the offset does not follow noise, and it does not move while a
-    jump's error is at its peak). block: [size Nm, speed threshold rad/s, acceleration
-    threshold rad/s^2, hold s, ramp s]; memory: [the offset, its target, how long the target
-    has held (s)]."""
+    speed and acceleration: -(size + per speed x |speed|) while the tool turns at a steady
+    speed, 0 while it stands, brakes or speeds up; it moves towards that target at the target's
+    size per ramp once the phase (steady or not) has held for hold seconds (so the offset does
+    not follow noise, and it does not move while a jump's error is at its peak). block: [size
+    Nm, speed threshold rad/s, acceleration threshold rad/s^2, hold s, ramp s, per speed
+    Nm/(rad/s)]; memory: [the offset, the phase (-1 steady, 0 not), how long it has held
+    (s)]."""
     size, speed_min, accel_min, hold_s, ramp_s = block[0], block[1], block[2], block[3], block[4]
-    if size == 0.0:
+    per_speed = block[5]
+    if size == 0.0 and per_speed == 0.0:
         return 0.0
     steady = abs(speed_rad_s) >= speed_min and abs(accel_rad_s2) <= accel_min
-    target = -size if steady else 0.0
-    if target != memory[1]:
-        memory[1], memory[2] = target, 0.0
+    phase = -1.0 if steady else 0.0
+    if phase != memory[1]:
+        memory[1], memory[2] = phase, 0.0
     memory[2] += period_s
     if memory[2] >= hold_s:
-        step = size / ramp_s * period_s
+        full = size + per_speed * abs(speed_rad_s)
+        target = -full if steady else 0.0
+        step = full / ramp_s * period_s
         memory[0] += min(max(target - memory[0], -step), step)
     return memory[0]
 
@@ -665,7 +674,8 @@ class LQGController(KernelController):
             problem.gain(), forms[0], forms[-1], law.form, schedule, shape, offsets, accelerating,
             detector, self.preview_block(problem), self.constrained_block(problem),
             [p.anticipation_bias_Nm, p.anticipation_speed_rad_s, p.anticipation_accel_rad_s2,
-             p.anticipation_hold_s, p.anticipation_ramp_s]])
+             p.anticipation_hold_s, p.anticipation_ramp_s,
+             p.anticipation_speed_bias_Nms_per_rad]])
         memory = jump_memory_size(n_x, int(detector[0]))
         self.set_kernel(ControllerKernel(lqg_update, kernel_params,
                                          np.zeros(2 * n_x + 4 + memory + ANTICIPATION_MEMORY)))

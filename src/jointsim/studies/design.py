@@ -94,6 +94,7 @@ SEARCHED: dict[str, tuple[float, float]] = {
     "jump_sigma": (3.0, 30.0),
     "jump_precision_rad_s2": (100.0, 1e4),
     "anticipation_bias_Nm": (1e-3, 1.0),
+    "anticipation_speed_bias_Nms_per_rad": (1e-5, 0.01),
     "fitted_voltage_psd": (1e-4, 1e6),
     "fitted_disturbance_psd": (1e-2, 1e8),
     "fitted_jump_filter_voltage_psd": (1e-5, 1e6),
