@@ -235,6 +235,42 @@ def test_design_refuses_bad_options(option, tmp_path, capsys):
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.parametrize("option, message", [
+    (["--delay", "1,2"], "--delay 1,2: each delay must be 0 or 1"),
+    (["--rate", "20k,fast"], "--rate: 'fast' is not a rate"),
+    (["--rate", "0"], "--rate: '0' must be a finite rate > 0 Hz")])
+def test_design_refuses_bad_timings(option, message, tmp_path, capsys):
+    path = MODELS / "test_joint.xml"
+    assert cli.main(["design", str(path), "--out", str(tmp_path / "d"), *option]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_a_design_over_several_timings_runs_each_case_as_the_scenario_at_that_timing():
+    """--rate 20k,10k --delay 1,0: every seed and the torque step at each of the four
+    timings, and a case at 10 kHz without the delay gives the metrics of the scenario run
+    at that timing by itself; the scenario's own timing is listed once, first."""
+    path = MODELS / "scenarios" / "two_stage_hard.toml"
+    start = load_scenario(path).controller_params
+    timings = [(20000.0, 1), (20000.0, 0), (10000.0, 1), (10000.0, 0)]
+    problem, _ = design.build_problem(path, [], 1, 0, start, (), lambda text: None,
+                                      ("scenario",), "lqg", "both", "tail", timings=timings)
+    assert problem.timings == ("", "20 kHz d0", "10 kHz d1", "10 kHz d0")
+    labels = [case.label for case in problem.cases]
+    assert "scenario, seed 0 @ 10 kHz d0" in labels and len(labels) == 8
+    assert sum(case.profile == design.TORQUE_STEP for case in problem.cases) == 4
+    for timing, (rate, delay) in zip(problem.timings, timings, strict=True):
+        context = problem.benches[design.variant("scenario", timing)].controller.context
+        assert (context.period_s, context.delay_samples) == (1.0 / rate, delay)
+    case = design.DesignCase("scenario", 0, timing="10 kHz d0")
+    row = design.evaluate(problem, start, [case])[0]
+    alone = load_scenario(path, ['run.engine="exact"', "run.control_rate_Hz=10000",
+                                 "run.delay_samples=0"])
+    metrics = run_bench(alone, build_bench(alone)).metrics
+    assert row["R0_Nm"] == metrics["max_torque_error_before_snug_Nm"]
+    assert row["R1_Nm"] == metrics["max_torque_error_after_snug_Nm"]
+
+
 def test_check_verdict_follows_the_bound():
     """check's verdict: a bound (with anticipation) above the R1 limit means no controller
     can meet R1 whatever the quasi-static demands say; without anticipation only informs, and
@@ -398,13 +434,13 @@ def test_the_shipped_10khz_scenario_meets_r0_more_often_than_the_20khz_detector_
     """two_stage_hard_10k sets lqg's tool-jump detector for 10 kHz with the delay (4 sigma,
     the whole first estimate): on 20 noise seeds no design saw it meets R0 in more runs than
     the same scenario with the defaults (5 sigma, half), and R1 in no fewer, both without the
-    scenario's braking anticipation (with it, 18 each on these seeds; on seeds 1000-1099 84
-    against 79)."""
+    scenario's braking anticipation."""
     path = MODELS / "scenarios" / "two_stage_hard_10k.toml"
     defaults = ["controller.lqg.jump_sigma=5.0", "controller.lqg.jump_first_fraction=0.5"]
+    plain = ["controller.lqg.anticipation_bias_Nm=0.0",
+             "controller.lqg.anticipation_speed_bias_Nms_per_rad=0.0"]
     passes = []
-    for sets in (["controller.lqg.anticipation_bias_Nm=0.0"],
-                 ["controller.lqg.anticipation_bias_Nm=0.0", *defaults]):
+    for sets in (plain, [*plain, *defaults]):
         runs = [run_bench(s, build_bench(s)).metrics for s in
                 (load_scenario(path, [f"run.seed={3000 + k}", 'run.engine="exact"', *sets])
                  for k in range(20))]

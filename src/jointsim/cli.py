@@ -303,10 +303,13 @@ def _add_design(commands: argparse._SubParsersAction) -> None:
     design.add_argument("--controller", default="lqg", choices=("lqg", "preview"),
                         help="the controller designed (default lqg)")
     design.add_argument("--joint", default=None, choices=JOINTS, help="joint law")
-    design.add_argument("--rate", type=float, default=None,
-                        help="control rate, Hz (default: the scenario's, 20000)")
-    design.add_argument("--delay", type=int, default=None, choices=(0, 1),
-                        help="computation delay, samples (default: the scenario's, 1)")
+    design.add_argument("--rate", default=None,
+                        help="control rate, Hz (default: the scenario's, 20000); a list "
+                             "(20k,10k) designs one controller for every rate and --delay "
+                             "listed, the first the written scenario's")
+    design.add_argument("--delay", default=None,
+                        help="computation delay, samples: 0 or 1 (default: the scenario's, "
+                             "1); a list (1,0) as for --rate")
     _add_set(design)
     design.add_argument("--evaluations", type=int, default=60,
                         help="how many designs the search may try")

@@ -18,6 +18,8 @@ where R0's stricter limit before snug would make the search give up R1), over a 
 - the torque step of `jointsim evaluate` (tool held still, 0 -> 50 Nm), a guard: it does not
   enter the figure unless it diverges or fails, and then fails the candidate, so that no
   design diverges anywhere in the evaluation.
+- timings (`--rate 20k,10k --delay 1,0`): every case above at each control rate and delay
+  listed (the first is the scenario's), for weights that must serve them all.
 
 The search is Nelder-Mead (scipy, derivative-free) in the logarithms of the searched values,
 from the scenario's own [controller.<name>] (the defaults unless given), within `evaluations`
@@ -66,6 +68,7 @@ from jointsim.studies.evaluation import (
     StepSettings,
     corner_factors,
     corner_label,
+    parse_rate,
     torque_step_bench,
 )
 
@@ -128,18 +131,37 @@ FAILED_SCORE_NM = 10.0
 
 @dataclass(frozen=True)
 class DesignCase:
-    """One run of the design's objective: a profile of PROFILES, a noise seed, or a corner."""
+    """One run of the design's objective: a profile of PROFILES, a noise seed, or a corner, at
+    the scenario's timing or another one (`timing`: `timing_label`, "" for the scenario's)."""
 
     profile: str
     seed: int
     corner: str = ""
+    timing: str = ""
+
+    @property
+    def variant(self) -> str:
+        """The key of the case's scenario and bench in the Problem."""
+        return variant(self.profile, self.timing)
 
     @property
     def label(self) -> str:
         if self.profile == TORQUE_STEP:
             step = StepSettings()
-            return f"{TORQUE_STEP} {step.from_Nm:g} -> {step.to_Nm:g} Nm, tool held still"
-        return f"{self.profile}, {self.corner or f'seed {self.seed}'}"
+            text = f"{TORQUE_STEP} {step.from_Nm:g} -> {step.to_Nm:g} Nm, tool held still"
+        else:
+            text = f"{self.profile}, {self.corner or f'seed {self.seed}'}"
+        return f"{text} @ {self.timing}" if self.timing else text
+
+
+def timing_label(rate_Hz: float, delay_samples: int) -> str:
+    """A control timing as the report names it, e.g. "10 kHz d1"."""
+    return f"{rate_Hz / 1e3:g} kHz d{delay_samples}"
+
+
+def variant(profile: str, timing: str) -> str:
+    """A profile's key at a timing: the profile's name at the scenario's own."""
+    return f"{profile} @ {timing}" if timing else profile
 
 
 TORQUE_STEP = "torque step"
@@ -152,7 +174,9 @@ class Problem:
     it designs (DESIGNED)."""
 
     scenarios: dict[str, Scenario]
+    """By `variant` (profile and timing)."""
     benches: dict[str, Bench]
+    """By `variant`; the torque step's too."""
     cases: list[DesignCase]
     searched: tuple[str, ...]
     controller: str = "lqg"
@@ -161,6 +185,14 @@ class Problem:
     max_saturation: float = 1.0
     """The largest share of a run's samples whose voltage command may be at the limit; a run
     above it scores as failed (`score`)."""
+    timings: tuple[str, ...] = ("",)
+    """The timings designed for (`timing_label`; "" first, the scenario's own)."""
+
+    @property
+    def profiles(self) -> list[str]:
+        """The tool profiles designed for (the scenario's first)."""
+        return list(dict.fromkeys(case.profile for case in self.cases
+                                  if case.profile != TORQUE_STEP))
 
     def params(self, start: LQGParams, logs: np.ndarray) -> LQGParams:
         """The start with the searched values set from their logarithms (kept in range)."""
@@ -178,14 +210,20 @@ def searched_names(start: LQGParams) -> tuple[str, ...]:
     return tuple(name for name in SEARCHED if (getattr(start, name, 0.0) or 0.0) > 0.0)
 
 
-def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Sequence[str]
-                      ) -> dict[str, Scenario]:
-    """The scenario of every profile named, on `engine`."""
+def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Sequence[str],
+                      timings: Sequence[tuple[float, int]] = ()) -> dict[str, Scenario]:
+    """The scenario of every profile named, on `engine`, at its own timing and at each of
+    `timings` (control rate Hz, delay samples), by `variant`."""
     chosen = {}
     for name in profiles:
         settings = PROFILES[name]
         extra = [("design", s) for s in settings] + [("design", f'run.engine="{engine}"')]
         chosen[name] = load_scenario(source, [*user, *extra])
+        for rate, delay in timings:
+            timed = [("--rate", f"run.control_rate_Hz={rate!r}"),
+                     ("--delay", f"run.delay_samples={delay}")]
+            chosen[variant(name, timing_label(rate, delay))] = load_scenario(
+                source, [*user, *extra, *timed])
     return chosen
 
 
@@ -193,9 +231,10 @@ def run_case(problem: Problem, params: LQGParams, case: DesignCase,
              designs: dict[str, Any]) -> dict[str, Any]:
     """The metrics of one case with `params` (designs: the controllers made so far for these
     params, by corner; the torque step's under its profile's name, on the scenario's own)."""
-    scenario = problem.scenarios.get(case.profile, problem.scenarios["scenario"])
-    bench = problem.benches[case.profile]
-    key = case.profile if case.profile == TORQUE_STEP else case.corner
+    step = case.profile == TORQUE_STEP
+    scenario = problem.scenarios[variant("scenario", case.timing) if step else case.variant]
+    bench = problem.benches[case.variant]
+    key = (case.timing, TORQUE_STEP if step else case.corner)
     if key not in designs:
         context = bench.controller.context
         if case.corner:
@@ -203,7 +242,7 @@ def run_case(problem: Problem, params: LQGParams, case: DesignCase,
         designs[key] = build_controller(problem.controller, params, context)
     sensors = SensorModel(scenario.sensors, np.random.default_rng(case.seed))
     run = replace(bench, controller=designs[key], sensors=sensors)
-    if case.profile == TORQUE_STEP:
+    if step:
         trace = simulate_on_engine(run)
         metrics = {"status": trace.status, "sim_time_s": trace.sim_time_s,
                    "max_torque_error_after_snug_Nm": math.nan,
@@ -252,7 +291,7 @@ def evaluate(problem: Problem, params: LQGParams, cases: Sequence[DesignCase] | 
                      "R0_pass": metrics.get("R0_pass", False),
                      "R1_pass": metrics.get("R1_pass", False),
                      "saturation": metrics.get("voltage_saturation_fraction", math.nan),
-                     "score_Nm": score(metrics, problem.benches[case.profile].profile.duration_s,
+                     "score_Nm": score(metrics, problem.benches[case.variant].profile.duration_s,
                                        problem.objective, problem.max_saturation)})
         if case.profile == TORQUE_STEP:
             rows[-1]["guard"] = True
@@ -362,13 +401,13 @@ class HeldOut:
 def held_out(problem: Problem, params: LQGParams, count: int) -> HeldOut:
     """`params` on `count` noise seeds per profile that the search never saw (HELD_OUT_SEED
     on), so that a design fitted to the noise of its few seeds shows it."""
-    cases = [DesignCase(profile, HELD_OUT_SEED + k) for profile in problem.scenarios
-             for k in range(count)]
+    cases = [DesignCase(profile, HELD_OUT_SEED + k, timing=timing)
+             for profile in problem.profiles for timing in problem.timings for k in range(count)]
     rows = evaluate(problem, params, cases)
     summary = {}
-    for profile in problem.scenarios:
-        mine = [row for row, case in zip(rows, cases, strict=True) if case.profile == profile]
-        summary[profile] = {"runs": len(mine),
+    for key in dict.fromkeys(case.variant for case in cases):
+        mine = [row for row, case in zip(rows, cases, strict=True) if case.variant == key]
+        summary[key] = {"runs": len(mine),
                             "R0_pass": sum(row["R0_pass"] for row in mine),
                             "R1_pass": sum(row["R1_pass"] for row in mine),
                             "worst_R0_Nm": max(row["R0_Nm"] for row in mine),
@@ -393,7 +432,7 @@ def _held_out_lines(checks: dict[str, HeldOut], count: int) -> list[str]:
              f"searched): runs meeting R0 / R1, worst R0 / R1 Nm"]
     for title, check in checks.items():
         for profile, s in check.profiles.items():
-            lines.append(f"    {title:9s} {profile:13s} R0 {s['R0_pass']:3d}/{s['runs']:<3d} "
+            lines.append(f"    {title:9s} {profile:24s} R0 {s['R0_pass']:3d}/{s['runs']:<3d} "
                          f"R1 {s['R1_pass']:3d}/{s['runs']:<3d} worst {s['worst_R0_Nm']:.4f} / "
                          f"{s['worst_R1_Nm']:.4f}")
     return lines
@@ -438,21 +477,31 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
                   start: LQGParams, searched: Sequence[str],
                   report: Callable[[str], None], profiles: Sequence[str] = tuple(PROFILES),
                   controller: str = "lqg", objective: str = "both", statistic: str = "worst",
-                  max_saturation: float = 1.0) -> tuple[Problem, list[dict[str, Any]]]:
-    """The problem, with the `corners` worst corners of the start kept (and their rows)."""
+                  max_saturation: float = 1.0, timings: Sequence[tuple[float, int]] = ()
+                  ) -> tuple[Problem, list[dict[str, Any]]]:
+    """The problem, with the `corners` worst corners of the start kept (and their rows);
+    `timings`: (control rate Hz, delay samples) designed for besides the scenario's own, each
+    with every profile, seed, corner and the torque step."""
     probe = load_scenario(source, list(user))
     engine = _engine_for(probe)
     profiles = [name for name in dict.fromkeys(["scenario", *profiles])  # the scenario's always
                 if name == "scenario" or _drivable(source, user, name, report)]
-    scenarios = profile_scenarios(source, user, engine, profiles)
+    own = (probe.run.control_rate_Hz, probe.run.delay_samples)
+    timings = [t for t in dict.fromkeys((float(r), int(d)) for r, d in timings) if t != own]
+    scenarios = profile_scenarios(source, user, engine, profiles, timings)
+    labels = ("", *(timing_label(*t) for t in timings))
     benches = {name: build_bench(s) for name, s in scenarios.items()}
-    benches[TORQUE_STEP] = torque_step_bench(scenarios["scenario"], StepSettings())
+    for timing in labels:
+        benches[variant(TORQUE_STEP, timing)] = torque_step_bench(
+            scenarios[variant("scenario", timing)], StepSettings())
     seed = probe.run.seed
-    cases = [DesignCase(profile, s) for profile in profiles for s in range(seeds)]
-    cases.append(DesignCase(TORQUE_STEP, seed))
-    everything = [DesignCase("scenario", seed, corner_label(c)) for c in CORNERS]
+    cases = [DesignCase(profile, s, timing=timing) for timing in labels
+             for profile in profiles for s in range(seeds)]
+    cases += [DesignCase(TORQUE_STEP, seed, timing=timing) for timing in labels]
+    everything = [DesignCase("scenario", seed, corner_label(c), timing)
+                  for timing in labels for c in CORNERS]
     problem = Problem(scenarios, benches, cases, tuple(searched), controller, objective,
-                      statistic, max_saturation)
+                      statistic, max_saturation, labels)
     if corners == 0:
         return problem, []
     rows = evaluate(problem, start, everything)
@@ -483,6 +532,14 @@ def _bounds(bench: Bench) -> tuple[list[dict[str, Any]], str]:
         return [], str(exc)
 
 
+def _delays(text: str | None) -> list[int]:
+    """--delay's samples, in order ([] when not given)."""
+    delays = [d.strip() for d in (text or "").split(",") if d.strip()]
+    if any(d not in ("0", "1") for d in delays):
+        raise ScenarioError(f"--delay {text}: each delay must be 0 or 1 (samples)")
+    return [int(d) for d in delays]
+
+
 def cmd_design(args: argparse.Namespace) -> int:
     source = Path(args.drivetrain)
     if source.suffix.lower() not in (".xml", ".toml"):
@@ -498,11 +555,15 @@ def cmd_design(args: argparse.Namespace) -> int:
     if unknown:
         raise ScenarioError(f"--profiles {args.profiles}: {', '.join(sorted(unknown))} unknown; "
                             f"choose among {', '.join(PROFILES)}")
+    rates = [parse_rate(r, "--rate") for r in (args.rate or "").split(",") if r.strip()]
+    delays = _delays(args.delay)
     user = shortcut_overrides(joint=args.joint) + [
-        (f"--{option}", f"run.{key}={value!r}") for option, key, value in
-        (("rate", "control_rate_Hz", args.rate), ("delay", "delay_samples", args.delay))
-        if value is not None] + list(args.overrides)
+        (f"--{option}", f"run.{key}={values[0]!r}") for option, key, values in
+        (("rate", "control_rate_Hz", rates), ("delay", "delay_samples", delays))
+        if values] + list(args.overrides)
     probe = load_scenario(source, user)
+    timings = [(rate, delay) for rate in rates or [probe.run.control_rate_Hz]
+               for delay in delays or [probe.run.delay_samples]]
     out = args.out or Path("runs") / f"design-{run_label(probe)}"
     check_creatable(out)
     if out.is_dir() and any(out.iterdir()):
@@ -525,19 +586,24 @@ def cmd_design(args: argparse.Namespace) -> int:
     searched = searched_names(start)
     problem, corner_rows = build_problem(source, user, args.seeds, args.corners, start,
                                          searched, say, profiles, name, args.objective,
-                                         args.statistic, args.max_saturation)
+                                         args.statistic, args.max_saturation, timings)
+    probe_timing = timing_label(probe.run.control_rate_Hz, probe.run.delay_samples)
+    if len(problem.timings) > 1:
+        say(f"  timings: {', '.join([probe_timing, *problem.timings[1:]])} (the first is the "
+            f"written scenario's)")
     engine = problem.scenarios["scenario"].run.engine
     kept = [f"{key} {'unset' if getattr(start, key) is None else getattr(start, key)}"
             for key in SEARCHED if key not in searched and hasattr(start, key)]
     say(f"  {len(problem.cases)} cases per design on the {engine} engine; searching "
         f"{', '.join(searched)}" + (f" (kept as they are: {', '.join(kept)})" if kept else ""))
     _, history = design(problem, start, args.evaluations, say)
-    every = problem.cases + [DesignCase("scenario", probe.run.seed, corner_label(c))
-                             for c in CORNERS]
+    every = problem.cases + [DesignCase("scenario", probe.run.seed, corner_label(c), timing)
+                             for timing in problem.timings for c in CORNERS]
     every = list(dict.fromkeys(every))
     start_rows = evaluate(problem, start, every)
     best, best_rows = finalists(problem, start, start_rows, history, every, FINALISTS)
-    say(f"  the {FINALISTS} best designs on every case (all 16 corners): the winner's "
+    say(f"  the {FINALISTS} best designs on every case (all 16 corners at every timing): the "
+        f"winner's "
         f"{problem.statistic} {figure(best_rows, problem.statistic):.4f} Nm, the start's "
         f"{figure(start_rows, problem.statistic):.4f} Nm")
     mujoco = replace(problem.scenarios["scenario"],
@@ -578,7 +644,8 @@ def cmd_design(args: argparse.Namespace) -> int:
               "controller": name, "objective": OBJECTIVES[args.objective],
               "statistic": STATISTICS[args.statistic], "max_saturation": args.max_saturation,
               "searched": list(searched),
-              "profiles": {k: list(PROFILES[k]) for k in problem.scenarios},
+              "profiles": {k: list(PROFILES[k]) for k in problem.profiles},
+              "timings": [probe_timing, *problem.timings[1:]],
               "start": to_mapping(start), "designed": to_mapping(best),
               "corners_with_start": corner_rows, "start_rows": start_rows,
               "designed_rows": best_rows, "worst_start_Nm": worst(start_rows),

@@ -457,15 +457,16 @@ def _step_case(base: Scenario, name: str, rate: float, delay: int,
 # ---------------------------------------------------------------- command line
 
 
-def _rate(text: str) -> float:
+def parse_rate(text: str, option: str = "--rates") -> float:
+    """A control rate given on the command line (Hz; "20k" is 20000)."""
     text = text.strip().lower()
     scale = 1e3 if text.endswith("k") else 1.0
     try:
         value = float(text.rstrip("k")) * scale
     except ValueError:
-        raise ScenarioError(f"--rates: {text!r} is not a rate (e.g. 20k or 20000)") from None
+        raise ScenarioError(f"{option}: {text!r} is not a rate (e.g. 20k or 20000)") from None
     if not (math.isfinite(value) and value > 0):
-        raise ScenarioError(f"--rates: {text!r} must be a finite rate > 0 Hz")
+        raise ScenarioError(f"{option}: {text!r} must be a finite rate > 0 Hz")
     return value
 
 
@@ -517,7 +518,7 @@ def _matrix_options(args: argparse.Namespace, base: Scenario) -> list[Any]:
     controllers = _names(args.controllers, list(CONTROLLERS), "--controllers")
     joints = _names(args.joints, ("hard", "soft", "stiffest", "custom"), "--joints")
     conditions = _names(args.conditions, CONDITIONS, "--conditions")
-    rates = [_rate(r) for r in args.rates.split(",") if r.strip()]
+    rates = [parse_rate(r) for r in args.rates.split(",") if r.strip()]
     delays = [base.run.delay_samples] if args.delays is None else \
         [int(d) for d in _names(args.delays, ("0", "1"), "--delays")]
     if not 0 <= args.corners <= len(CORNERS) or args.seeds < 0 or \
