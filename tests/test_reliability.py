@@ -30,7 +30,7 @@ from jointsim.io.scenario import (
     shortcut_overrides,
 )
 from jointsim.io.workers import WorkerPool
-from jointsim.studies.evaluation import _rate
+from jointsim.studies.evaluation import parse_rate
 
 # A short hard-joint tightening (about 0.15 s simulated).
 SHORT = ["joint.rundown_turns=0.5", "tool.ramp_up_s=0.02", "tool.pause_s=0.01",
@@ -494,7 +494,7 @@ def test_the_pool_returns_every_result_and_reports_a_refused_task():
         assert len(set(workers)) == 2 and os.getpid() not in workers
         # a refused task (a JointsimError in the worker) comes back with its message
         with pytest.raises(JointsimError, match="--rates: 'nan' must be a finite rate"):
-            list(pool.imap_unordered(_rate, [("20k",), ("nan",)]))
+            list(pool.imap_unordered(parse_rate, [("20k",), ("nan",)]))
     assert not any(alive(pid) for pid in workers)
 
 
