@@ -1,4 +1,6 @@
-"""Reproduce the default gains and weights of the controllers (`pid`, `ff`, `ff_current`, `lqg`).
+"""Reproduce the default gains of `pid`, `ff` and `ff_current`, and the hand method `lqg`'s
+weights came from before `jointsim design` (since 2026-12-24 lqg's defaults are that command's,
+over the evaluation matrix's four timings; the lqg grid here varies four keys around them).
 
 Method, the same for every structure:
 1. A grid of candidate gains/weights.
@@ -21,7 +23,8 @@ Method, the same for every structure:
     .venv/bin/python scripts/tune_controllers.py [--controllers pid,ff,ff_current,lqg] [--quick]
 
 It prints each candidate's screen and score and, at the end, the winners as [controller.NAME]
-TOML sections; the defaults in src/jointsim/controllers/*.py are these numbers.
+TOML sections; the defaults of pid, ff and ff_current in src/jointsim/controllers/*.py are
+these numbers.
 A full run takes about 10 minutes for `lqg` and 10 for the other three together, on one core
 (`--quick` tries four evenly spread candidates per structure).
 """

@@ -19,6 +19,15 @@ os.makedirs(os.environ["HOME"], exist_ok=True)
 os.environ["DASK_TEMPORARY_DIRECTORY"] = os.path.join(_scratch, "dask")
 
 
+from jointsim.controllers.lqg import HAND_TUNED as EARLIER_LQG_WEIGHTS  # noqa: E402
+
+# lqg's default weights before they came from `jointsim design` over four timings
+# (2026-12-24): the tests whose case was built on them (a corner they miss without the motor
+# fit, the detector's figures, an engine comparison near a detection threshold) keep them.
+EARLIER_LQG = [f"controller.lqg.{key}={value!r}" for key, value in EARLIER_LQG_WEIGHTS.items()]
+"""The same as scenario overrides."""
+
+
 SHORT_TIGHTENING = {"joint.rundown_turns": 0.5, "tool.ramp_up_s": 0.02, "tool.pause_s": 0.01,
                     "tool.second_ramp_s": 0.02, "tool.final_hold_s": 0.01}
 """A short tightening as scenario keys (campaign files' [fixed])."""

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import EARLIER_LQG
 
 from jointsim.cli import main
 from jointsim.io.scenario import MODELS_DIR, load_scenario
@@ -91,7 +92,7 @@ def test_a_transducer_offset_moves_the_true_peak_torque_by_minus_itself():
     # true torque at shut-off (and the overshoot after it, the same motion) moves by -offset;
     # plus the difference of the bench's emulation errors at the two peaks (0.15-0.29 Nm each
     # with lqg's jump detector, which acts on the shut-off's jump a sample sooner or later)
-    scenario = load_scenario(PROGRAM_SCENARIO)
+    scenario = load_scenario(PROGRAM_SCENARIO, EARLIER_LQG)  # the errors above are theirs
     base, low, high = _rows(scenario, [0.0, -1.5, 1.0])
     assert low["peak_torque_Nm"] - base["peak_torque_Nm"] == pytest.approx(1.5, abs=0.15)
     assert high["peak_torque_Nm"] - base["peak_torque_Nm"] == pytest.approx(-1.0, abs=0.15)

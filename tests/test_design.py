@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import EARLIER_LQG_WEIGHTS
 
 from jointsim import cli
 from jointsim.controllers import build_controller
@@ -185,11 +186,12 @@ def test_design_finds_the_optimum_a_brute_force_grid_finds():
     apart), no worse than the grid's best and within one grid step of its place."""
     problem = _jerk_problem()
     grid = np.geomspace(1e8, 1e12, 9)
-    scores = [design.worst(design.evaluate(problem, LQGParams(tool_jerk_psd=float(v))))
+    base = LQGParams(**EARLIER_LQG_WEIGHTS)  # a landscape with a clear interior optimum
+    scores = [design.worst(design.evaluate(problem, replace(base, tool_jerk_psd=float(v))))
               for v in grid]
     best = int(np.argmin(scores))
     assert 0 < best < len(grid) - 1  # an interior optimum: there is something to find
-    found, history = design.design(problem, LQGParams(tool_jerk_psd=1e8), evaluations=16)
+    found, history = design.design(problem, replace(base, tool_jerk_psd=1e8), evaluations=16)
     found_score = min(entry["figure_Nm"] for entry in history)
     assert found_score <= scores[best] + 1e-6
     assert abs(np.log10(found.tool_jerk_psd / grid[best])) <= 0.5 + 1e-9

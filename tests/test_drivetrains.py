@@ -13,6 +13,7 @@ import control
 import mujoco
 import numpy as np
 import pytest
+from conftest import EARLIER_LQG
 from scipy.integrate import solve_ivp
 
 from jointsim import cli
@@ -316,7 +317,10 @@ def test_every_shipped_drivetrain_passes_check_and_runs_on_both_engines(path: Pa
     assert "naming contract and parameters ok" in out
     assert 'exact engine (run.engine = "exact"): yes, linear' in out
     assert (path.parent / "README.md").is_file() or path == DEFAULT
-    settings = SHORT  # lqg, designed on the full chain where the two-mass model is not it
+    # lqg, designed on the full chain where the two-mass model is not it; with the earlier
+    # default weights, whose detector at 5 sigma keeps its decisions on both engines' 1e-7
+    # apart plants the same (at 3.4 sigma one flips on direct_drive: 1.3e-3 Nm apart)
+    settings = SHORT + EARLIER_LQG
     result = run_scenario(load_scenario(path, settings))
     trace, profile = result.trace, result.bench.profile
     assert trace.status == "completed", trace.message

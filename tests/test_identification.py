@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.integrate
+from conftest import EARLIER_LQG
 
 from jointsim.controllers.chain import BenchChain
 from jointsim.controllers.identification import (
@@ -32,7 +33,10 @@ DRIVETRAINS = Path(__file__).parents[1] / "models" / "drivetrains"
 GEAR_STAGE = DRIVETRAINS / "gear_stage" / "gear_stage.xml"
 THREE_MASS = DRIVETRAINS / "three_mass" / "three_mass.xml"
 THREE_MASS_SCENARIO = DRIVETRAINS.parent / "scenarios" / "three_mass_two_stage_hard.toml"
-TEN_KHZ_DELAYED = ["run.control_rate_Hz=10000", "run.delay_samples=1", 'run.engine="exact"']
+# The earlier default weights: the worst corner misses R1 with them until the fit (the weights
+# of now, from jointsim design, meet it there without: 0.44 Nm).
+TEN_KHZ_DELAYED = ["run.control_rate_Hz=10000", "run.delay_samples=1", 'run.engine="exact"',
+                   *EARLIER_LQG]
 
 
 def _held_voltage_history(rhs, states: int, transducer_Nm, delay_samples: int, n: int,

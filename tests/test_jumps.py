@@ -5,6 +5,7 @@ the closed loop the profile's own acceleration jumps."""
 import numpy as np
 import pytest
 import scipy.integrate
+from conftest import EARLIER_LQG
 
 from jointsim.controllers.design import JointSidePlant, zoh
 from jointsim.controllers.jumps import jump_block, jump_correct, jump_memory_size, jump_predict
@@ -88,7 +89,10 @@ def test_sensor_noise_alone_is_no_jump_at_5_sigma_but_is_at_2():
 
 @pytest.fixture(scope="module")
 def noise_free_10kHz():
-    sets = ["sensors.noise=false", "run.control_rate_Hz=10000.0", 'run.engine="exact"']
+    # the detector's figures (README: lqg's tool-jump detector) are at its earlier 5 sigma and
+    # 700 rad/s^2, with the weights of then
+    sets = ["sensors.noise=false", "run.control_rate_Hz=10000.0", 'run.engine="exact"',
+            *EARLIER_LQG]
     with_detector = run_scenario(load_scenario(None, sets))
     without = run_scenario(load_scenario(None, [*sets, "controller.lqg.jump_sigma=0.0"]))
     return with_detector, without

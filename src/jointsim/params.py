@@ -46,6 +46,13 @@ def param(
     return dataclasses.field(default=default, metadata=meta)
 
 
+def redefault(base: type, name: str, default: Any) -> Any:
+    """A subclass's field: `base`'s field `name` (its unit, range and doc) with another
+    default."""
+    field = next(f for f in dataclasses.fields(base) if f.name == name)
+    return dataclasses.field(default=default, metadata=field.metadata)
+
+
 def _range_text(meta: Mapping[str, Any]) -> str:
     if meta["choices"]:
         return "one of " + ", ".join(meta["choices"])

@@ -116,37 +116,48 @@ def after_fit_param(replaced: str, unit: str, hi: float, note: str = "") -> floa
                      f"unchanged){note}")
 
 
+HAND_TUNED = {"weight_torque_Nm": 0.1, "weight_integral_Nms": 3e-3, "weight_voltage_step_V": 100.0,
+              "tool_jerk_psd": 3e9, "tool_accel_decay_per_s": 1000.0,
+              "feedforward_jerk_psd": 2e11, "disturbance_psd": 1e4, "voltage_psd": 100.0,
+              "kink_smoothing_rad": 1e-2, "jump_sigma": 5.0, "jump_precision_rad_s2": 700.0}
+"""lqg's searched defaults until 2026-12-24 (scripts/tune_controllers.py and scans of the
+evaluation matrix), before they came from `jointsim design`; preview keeps them, and so do the
+scenarios whose settings were chosen with them."""
+
+
 @dataclass(frozen=True)
 class LQGParams:
     """The `[controller.lqg]` section: LQ weights as tolerated errors, estimator noise levels.
 
-    Defaults from `scripts/tune_controllers.py` (weights, jerk density and decay searched; the
-    rest physical: the bench's sensor noise, a 5 Nm error clamp, a 10 mrad kink blend); the
-    feedforward filter's jerk density and the disturbance's density from scans of the
-    evaluation matrix (hard and soft joint, 10 and 20 kHz, delay 0 and 1, noise seeds and
-    model-error corners; controllers/README.md: lqg's feedforward filter); the tool-jump
-    detector's threshold, precision and first fraction from scans at 10 kHz with the delay (5
-    seeds, 16 corners) and at 20 kHz (controllers/README.md: lqg's tool-jump detector)."""
+    The searched defaults (the LQ torque, integral and voltage-step weights, the estimator's
+    and the feedforward filter's tool models, the disturbance and voltage densities, the kink
+    smoothing, the tool-jump detector's threshold and precision) are `jointsim design
+    models/test_joint.xml --rate 20k,10k --delay 1,0 --profiles scenario --seeds 20 --corners
+    4 --evaluations 80 --statistic tail --objective r1` (2026-12-24, to 3 significant digits):
+    one set of weights for the evaluation matrix's four timings (controllers/README.md: the
+    default weights). The rest is physical: the bench's sensor noise, a 5 Nm error clamp, the
+    tool-jump detector's floor, window and first fraction (controllers/README.md: lqg's
+    tool-jump detector)."""
 
     weight_current_A: float = param(10.0, unit="A", lo=0.0, lo_open=True, hi=1e6,
                                     doc="LQ: tolerated current tracking error")
     weight_speed_rad_s: float = param(1.0, unit="rad/s", lo=0.0, lo_open=True, hi=1e6,
                                       doc="LQ: tolerated motor speed tracking error")
-    weight_torque_Nm: float = param(0.1, unit="Nm", lo=0.0, lo_open=True, hi=1e6,
+    weight_torque_Nm: float = param(0.139, unit="Nm", lo=0.0, lo_open=True, hi=1e6,
                                     doc="LQ: tolerated spring torque error (twist x k_s)")
-    weight_integral_Nms: float = param(3e-3, unit="Nm s", lo=0.0, lo_open=True, hi=1e6,
+    weight_integral_Nms: float = param(2.59e-3, unit="Nm s", lo=0.0, lo_open=True, hi=1e6,
                                        doc="LQ: tolerated integral of the torque error")
     weight_voltage_V: float = param(100.0, unit="V", lo=0.0, lo_open=True, hi=1e6,
                                     doc="LQ: tolerated feedback voltage")
-    weight_voltage_step_V: float = param(100.0, unit="V", lo=0.0, lo_open=True, hi=1e6,
+    weight_voltage_step_V: float = param(184.0, unit="V", lo=0.0, lo_open=True, hi=1e6,
                                          doc="LQ: tolerated change of the feedback voltage "
                                              "from one sample to the next")
-    tool_jerk_psd: float = param(3e9, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
+    tool_jerk_psd: float = param(2.18e9, unit="(rad/s^3)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
                                  doc="estimator: spectral density of the tool's jerk")
-    tool_accel_decay_per_s: float = param(1000.0, unit="1/s", lo=0.0, hi=1e6,
+    tool_accel_decay_per_s: float = param(1070.0, unit="1/s", lo=0.0, hi=1e6,
                                           doc="estimator: 1/tau of the tool acceleration's "
                                               "return to zero (0: random walk)")
-    feedforward_jerk_psd: float = param(2e11, unit="(rad/s^3)^2/Hz", lo=0.0, hi=1e20,
+    feedforward_jerk_psd: float = param(3.64e11, unit="(rad/s^3)^2/Hz", lo=0.0, hi=1e20,
                                         doc="the feedforward's tool filter: the tool's jerk "
                                             "density of a second, faster Kalman filter whose "
                                             "tool acceleration the feedforward uses (0: the "
@@ -155,9 +166,9 @@ class LQGParams:
         None, unit="1/s", lo=0.0, hi=1e6, kind=float,
         doc="the feedforward's tool filter: 1/tau of the tool acceleration's return to zero "
             "(0: random walk; default: the estimator's tool_accel_decay_per_s)")
-    disturbance_psd: float = param(1e4, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
+    disturbance_psd: float = param(1.19e4, unit="(Nm/s)^2/Hz", lo=0.0, lo_open=True, hi=1e20,
                                    doc="estimator: spectral density of the torque disturbance rate")
-    voltage_psd: float = param(1e2, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
+    voltage_psd: float = param(88.6, unit="V^2/Hz", lo=0.0, lo_open=True, hi=1e10,
                                doc="estimator: spectral density of the circuit's voltage error")
     current_noise_A: float | None = noise_param("A", 100.0, "current sensor")
     angle_noise_rad: float | None = noise_param("rad", 1.0, "motor angle sensor")
@@ -166,9 +177,9 @@ class LQGParams:
                                   doc="the torque error the LQ law sees is clamped to this: a "
                                       "large step is approached at bounded speed, not by a "
                                       "saturated overshoot")
-    kink_smoothing_rad: float = param(1e-2, unit="rad", lo=0.0, hi=1.0,
+    kink_smoothing_rad: float = param(7.37e-3, unit="rad", lo=0.0, hi=1.0,
                                       doc="half width of the smoothed snug kink in the reference")
-    jump_sigma: float = param(5.0, unit="standard deviations", lo=0.0, hi=100.0,
+    jump_sigma: float = param(3.38, unit="standard deviations", lo=0.0, hi=100.0,
                               doc="the tool-jump detector's threshold (controllers/jumps.py): "
                                   "a jump of the tool's acceleration is declared, and the "
                                   "estimates corrected for it, when its likelihood ratio on the "
@@ -179,7 +190,7 @@ class LQGParams:
     jump_window_s: float = param(2e-3, unit="s", lo=0.0, lo_open=True, hi=0.1,
                                  doc="the tool-jump detector: how far back it looks for the "
                                      "jump's instant")
-    jump_precision_rad_s2: float = param(700.0, unit="rad/s^2", lo=0.0, lo_open=True,
+    jump_precision_rad_s2: float = param(869.0, unit="rad/s^2", lo=0.0, lo_open=True,
                                          hi=1e9, doc="the tool-jump detector tests a jump only "
                                                      "on enough innovations to size it to this "
                                                      "(one standard deviation)")
