@@ -46,11 +46,14 @@ def param(
     return dataclasses.field(default=default, metadata=meta)
 
 
-def redefault(base: type, name: str, default: Any) -> Any:
-    """A subclass's field: `base`'s field `name` (its unit, range and doc) with another
-    default."""
-    field = next(f for f in dataclasses.fields(base) if f.name == name)
-    return dataclasses.field(default=default, metadata=field.metadata)
+def with_defaults(base: type, defaults: Mapping[str, Any], name: str) -> type:
+    """A frozen dataclass subclass of `base` whose fields named in `defaults` have those
+    defaults, their units, ranges and docs kept."""
+    fields = {f.name: f for f in dataclasses.fields(base)}
+    changed = [(key, fields[key].type,
+                dataclasses.field(default=value, metadata=fields[key].metadata))
+               for key, value in defaults.items()]
+    return dataclasses.make_dataclass(name, changed, bases=(base,), frozen=True)
 
 
 def _range_text(meta: Mapping[str, Any]) -> str:

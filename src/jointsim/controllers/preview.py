@@ -33,33 +33,21 @@ from jointsim.controllers.lqg import (
     preview_gains,
 )
 from jointsim.controllers.observer import tool_block
-from jointsim.params import param, redefault
+from jointsim.params import param, with_defaults
+
+HandTunedLQGParams = with_defaults(
+    LQGParams, {key: value for key, value in HAND_TUNED.items() if key != "kink_smoothing_rad"},
+    "HandTunedLQGParams")
+"""lqg's keys with the weights of before `jointsim design` made lqg's (`HAND_TUNED`), but
+for the kink smoothing, which preview sets itself."""
 
 
 @dataclass(frozen=True)
-class PreviewParams(LQGParams):
+class PreviewParams(HandTunedLQGParams):
     """The `[controller.preview]` section: lqg's, plus the preview horizon; with lqg's weights
-    of before `jointsim design` made lqg's (`HAND_TUNED`): preview's figures were measured with
-    them, and the designed weights, made for lqg's sharper kink smoothing, raise its worst R1
-    on the evaluation matrix from 0.459 to 0.490 Nm."""
-
-    weight_torque_Nm: float = redefault(LQGParams, "weight_torque_Nm",
-                                        HAND_TUNED["weight_torque_Nm"])
-    weight_integral_Nms: float = redefault(LQGParams, "weight_integral_Nms",
-                                           HAND_TUNED["weight_integral_Nms"])
-    weight_voltage_step_V: float = redefault(LQGParams, "weight_voltage_step_V",
-                                             HAND_TUNED["weight_voltage_step_V"])
-    tool_jerk_psd: float = redefault(LQGParams, "tool_jerk_psd", HAND_TUNED["tool_jerk_psd"])
-    tool_accel_decay_per_s: float = redefault(LQGParams, "tool_accel_decay_per_s",
-                                              HAND_TUNED["tool_accel_decay_per_s"])
-    feedforward_jerk_psd: float = redefault(LQGParams, "feedforward_jerk_psd",
-                                            HAND_TUNED["feedforward_jerk_psd"])
-    disturbance_psd: float = redefault(LQGParams, "disturbance_psd",
-                                       HAND_TUNED["disturbance_psd"])
-    voltage_psd: float = redefault(LQGParams, "voltage_psd", HAND_TUNED["voltage_psd"])
-    jump_sigma: float = redefault(LQGParams, "jump_sigma", HAND_TUNED["jump_sigma"])
-    jump_precision_rad_s2: float = redefault(LQGParams, "jump_precision_rad_s2",
-                                             HAND_TUNED["jump_precision_rad_s2"])
+    of before `jointsim design` made lqg's: preview's figures were measured with them, and the
+    designed weights, made for lqg's sharper kink smoothing, raise its worst R1 on the
+    evaluation matrix from 0.459 to 0.490 Nm."""
 
     horizon_s: float = param(5e-3, unit="s", lo=0.0, hi=0.1,
                              doc="how far ahead the preview looks along the law")
