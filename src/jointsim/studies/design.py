@@ -228,9 +228,10 @@ def profile_scenarios(source: Path, user: Sequence, engine: str, profiles: Seque
 
 
 def run_case(problem: Problem, params: LQGParams, case: DesignCase,
-             designs: dict[str, Any]) -> dict[str, Any]:
+             designs: dict[tuple[str, str], Any]) -> dict[str, Any]:
     """The metrics of one case with `params` (designs: the controllers made so far for these
-    params, by corner; the torque step's under its profile's name, on the scenario's own)."""
+    params, by timing and corner, the torque step's by timing and its profile's name; a
+    timing's profiles share a design: the profile does not enter it)."""
     step = case.profile == TORQUE_STEP
     scenario = problem.scenarios[variant("scenario", case.timing) if step else case.variant]
     bench = problem.benches[case.variant]
@@ -275,7 +276,7 @@ def score(metrics: dict[str, Any], duration_s: float, objective: str = "both",
 def evaluate(problem: Problem, params: LQGParams, cases: Sequence[DesignCase] | None = None
              ) -> list[dict[str, Any]]:
     """One row per case: its label, R0 and R1 errors (Nm), status and score."""
-    designs: dict[str, Any] = {}
+    designs: dict[tuple[str, str], Any] = {}
     rows = []
     for case in problem.cases if cases is None else cases:
         try:
@@ -408,10 +409,10 @@ def held_out(problem: Problem, params: LQGParams, count: int) -> HeldOut:
     for key in dict.fromkeys(case.variant for case in cases):
         mine = [row for row, case in zip(rows, cases, strict=True) if case.variant == key]
         summary[key] = {"runs": len(mine),
-                            "R0_pass": sum(row["R0_pass"] for row in mine),
-                            "R1_pass": sum(row["R1_pass"] for row in mine),
-                            "worst_R0_Nm": max(row["R0_Nm"] for row in mine),
-                            "worst_R1_Nm": max(row["R1_Nm"] for row in mine)}
+                        "R0_pass": sum(row["R0_pass"] for row in mine),
+                        "R1_pass": sum(row["R1_pass"] for row in mine),
+                        "worst_R0_Nm": max(row["R0_Nm"] for row in mine),
+                        "worst_R1_Nm": max(row["R1_Nm"] for row in mine)}
     return HeldOut(summary, figure(rows, problem.statistic))
 
 
