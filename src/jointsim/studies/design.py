@@ -68,7 +68,8 @@ from jointsim.studies.evaluation import (
     StepSettings,
     corner_factors,
     corner_label,
-    parse_rate,
+    parse_delays,
+    parse_rates,
     torque_step_bench,
 )
 
@@ -187,6 +188,11 @@ class Problem:
     above it scores as failed (`score`)."""
     timings: tuple[str, ...] = ("",)
     """The timings designed for (`timing_label`; "" first, the scenario's own)."""
+
+    def every_corner(self, seed: int) -> list[DesignCase]:
+        """The scenario's profile at each model-error corner and timing, noise seed `seed`."""
+        return [DesignCase("scenario", seed, corner_label(c), timing)
+                for timing in self.timings for c in CORNERS]
 
     @property
     def profiles(self) -> list[str]:
@@ -499,10 +505,9 @@ def build_problem(source: Path, user: Sequence, seeds: int, corners: int,
     cases = [DesignCase(profile, s, timing=timing) for timing in labels
              for profile in profiles for s in range(seeds)]
     cases += [DesignCase(TORQUE_STEP, seed, timing=timing) for timing in labels]
-    everything = [DesignCase("scenario", seed, corner_label(c), timing)
-                  for timing in labels for c in CORNERS]
     problem = Problem(scenarios, benches, cases, tuple(searched), controller, objective,
                       statistic, max_saturation, labels)
+    everything = problem.every_corner(seed)
     if corners == 0:
         return problem, []
     rows = evaluate(problem, start, everything)
@@ -533,14 +538,6 @@ def _bounds(bench: Bench) -> tuple[list[dict[str, Any]], str]:
         return [], str(exc)
 
 
-def _delays(text: str | None) -> list[int]:
-    """--delay's samples, in order ([] when not given)."""
-    delays = [d.strip() for d in (text or "").split(",") if d.strip()]
-    if any(d not in ("0", "1") for d in delays):
-        raise ScenarioError(f"--delay {text}: each delay must be 0 or 1 (samples)")
-    return [int(d) for d in delays]
-
-
 def cmd_design(args: argparse.Namespace) -> int:
     source = Path(args.drivetrain)
     if source.suffix.lower() not in (".xml", ".toml"):
@@ -556,8 +553,8 @@ def cmd_design(args: argparse.Namespace) -> int:
     if unknown:
         raise ScenarioError(f"--profiles {args.profiles}: {', '.join(sorted(unknown))} unknown; "
                             f"choose among {', '.join(PROFILES)}")
-    rates = [parse_rate(r, "--rate") for r in (args.rate or "").split(",") if r.strip()]
-    delays = _delays(args.delay)
+    rates = [] if args.rate is None else parse_rates(args.rate, "--rate")
+    delays = [] if args.delay is None else parse_delays(args.delay, "--delay")
     user = shortcut_overrides(joint=args.joint) + [
         (f"--{option}", f"run.{key}={values[0]!r}") for option, key, values in
         (("rate", "control_rate_Hz", rates), ("delay", "delay_samples", delays))
@@ -598,14 +595,11 @@ def cmd_design(args: argparse.Namespace) -> int:
     say(f"  {len(problem.cases)} cases per design on the {engine} engine; searching "
         f"{', '.join(searched)}" + (f" (kept as they are: {', '.join(kept)})" if kept else ""))
     _, history = design(problem, start, args.evaluations, say)
-    every = problem.cases + [DesignCase("scenario", probe.run.seed, corner_label(c), timing)
-                             for timing in problem.timings for c in CORNERS]
-    every = list(dict.fromkeys(every))
+    every = list(dict.fromkeys(problem.cases + problem.every_corner(probe.run.seed)))
     start_rows = evaluate(problem, start, every)
     best, best_rows = finalists(problem, start, start_rows, history, every, FINALISTS)
     say(f"  the {FINALISTS} best designs on every case (all 16 corners at every timing): the "
-        f"winner's "
-        f"{problem.statistic} {figure(best_rows, problem.statistic):.4f} Nm, the start's "
+        f"winner's {problem.statistic} {figure(best_rows, problem.statistic):.4f} Nm, the start's "
         f"{figure(start_rows, problem.statistic):.4f} Nm")
     mujoco = replace(problem.scenarios["scenario"],
                      run=replace(problem.scenarios["scenario"].run, engine="mujoco"))

@@ -470,6 +470,19 @@ def parse_rate(text: str, option: str = "--rates") -> float:
     return value
 
 
+def parse_rates(text: str, option: str = "--rates") -> list[float]:
+    """A comma-separated list of control rates (Hz; `parse_rate`)."""
+    return [parse_rate(r, option) for r in text.split(",") if r.strip()]
+
+
+def parse_delays(text: str, option: str = "--delays") -> list[int]:
+    """A comma-separated list of computation delays, in samples: each 0 or 1."""
+    delays = [d.strip() for d in text.split(",") if d.strip()]
+    if not delays or any(d not in ("0", "1") for d in delays):
+        raise ScenarioError(f"{option} {text}: each delay must be 0 or 1 (samples)")
+    return [int(d) for d in delays]
+
+
 def _names(text: str, allowed: Sequence[str], option: str) -> list[str]:
     names = [n.strip() for n in text.split(",") if n.strip()]
     bad = [n for n in names if n not in allowed]
@@ -518,9 +531,8 @@ def _matrix_options(args: argparse.Namespace, base: Scenario) -> list[Any]:
     controllers = _names(args.controllers, list(CONTROLLERS), "--controllers")
     joints = _names(args.joints, ("hard", "soft", "stiffest", "custom"), "--joints")
     conditions = _names(args.conditions, CONDITIONS, "--conditions")
-    rates = [parse_rate(r) for r in args.rates.split(",") if r.strip()]
-    delays = [base.run.delay_samples] if args.delays is None else \
-        [int(d) for d in _names(args.delays, ("0", "1"), "--delays")]
+    rates = parse_rates(args.rates)
+    delays = [base.run.delay_samples] if args.delays is None else parse_delays(args.delays)
     if not 0 <= args.corners <= len(CORNERS) or args.seeds < 0 or \
             (args.workers is not None and args.workers < 1):
         raise ScenarioError(f"--corners must be in [0, {len(CORNERS)}], --seeds >= 0, "
