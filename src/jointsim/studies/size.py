@@ -216,8 +216,8 @@ def heat_map(xs: Sequence[Any], ys: Sequence[Any], panels: Sequence, map_keys: S
     from matplotlib.colors import LogNorm
     from matplotlib.patches import Rectangle
 
-    fields = [("max_error_Nm", "achieved max error")] + \
-        ([("bound_Nm", "physical bound (causal)")] if bound else [])
+    fields = [("max_error_Nm", "achieved max error, Nm")] + \
+        ([("bound_Nm", "physical bound (causal), Nm")] if bound else [])
     fig, grid = plt.subplots(len(panels), len(fields), squeeze=False, layout="constrained",
                              figsize=(5.5 * len(fields) + 1.5, 4.6 * len(panels) + 0.6))
     norm = LogNorm(vmin=1 / COLOUR_SPAN, vmax=COLOUR_SPAN)
