@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jointsim.cli import main
+from jointsim.io.runs import run_scenario
 from jointsim.io.scenario import load_scenario
 from jointsim.studies.evaluation import (
     CORNERS,
@@ -119,6 +120,30 @@ def test_matrix_conditions_set_design_noise_and_seed():
     assert not nominal.sensors.noise and second.sensors.noise and second.run.seed == 1
     assert nominal.joint.name == "soft" and nominal.run.control_rate_Hz == 10000.0
     assert nominal.run.delay_samples == 0
+
+
+def test_noise_seeds_from_a_first_seed_are_those_runs_and_another_first_seed_is_refused(
+        tmp_path, capsys):
+    noise_only = ["--controllers", "lqg", "--conditions", "noise", "--seeds", "2"]
+    out = tmp_path / "held-out"
+    assert evaluate(out, *noise_only, "--first-seed", "2000") == 0
+    rows = {r["case"]: r for r in read_rows(out)}
+    assert sorted(rows) == ["seed 2000", "seed 2001"]
+    alone = run_scenario(load_scenario(None, SHORT + ["run.seed=2001"])).metrics
+    assert rows["seed 2001"]["max_torque_error_after_snug_Nm"] == \
+        alone["max_torque_error_after_snug_Nm"]
+    assert "R1" in capsys.readouterr().out
+    # The same folder with other seeds would mix two evaluations.
+    assert evaluate(out, *noise_only) == 2
+    assert "different scenario or options" in capsys.readouterr().err
+    # Seeds from 0 record what a folder written before --first-seed holds.
+    plain, explicit = tmp_path / "plain", tmp_path / "explicit"
+    assert evaluate(plain, *noise_only, "--seeds", "1") == 0
+    assert evaluate(explicit, *noise_only, "--seeds", "1", "--first-seed", "0") == 0
+    assert (plain / "configuration.json").read_text() == \
+        (explicit / "configuration.json").read_text()
+    assert evaluate(tmp_path / "bad", *noise_only, "--first-seed", "-1") == 2
+    assert "--first-seed >= 0" in capsys.readouterr().err
 
 
 def test_model_error_corners_are_design_factors_not_plant_changes():

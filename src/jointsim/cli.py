@@ -171,7 +171,12 @@ def _add_evaluation(commands: argparse._SubParsersAction) -> None:
                          "+-10 %%; noise: exact design, sensor noise, several seeds")
     ev.add_argument("--corners", type=int, default=MODEL_ERROR_CORNERS,
                     help=f"how many of the {MODEL_ERROR_CORNERS} model-error corners to run")
-    ev.add_argument("--seeds", type=int, default=5, help="noise condition: seeds 0..N-1")
+    ev.add_argument("--seeds", type=int, default=5,
+                    help="noise condition: how many seeds, from --first-seed on")
+    ev.add_argument("--first-seed", type=int, default=0,
+                    help="noise condition: the first seed (e.g. 2000 to check a design on "
+                         "seeds its search never saw: jointsim design searches 0 on and "
+                         "checks 1000 on)")
     _add_workers(ev)
     ev.add_argument("--no-torque-step", dest="torque_step", action="store_false",
                     help="skip the torque-step check after the matrix")

@@ -5,7 +5,8 @@ Conditions (each case is one full run of the scenario):
 - nominal: the controller designed with the plant's own parameters, sensor noise off;
 - model_error: designed with J_m, R, L, k_m each off by +-10 % (the 16 corners), the scenario's
   sensors (default: noise on) and seed;
-- noise: exact design, sensor noise on at the scenario's levels, seeds 0..n-1.
+- noise: exact design, sensor noise on at the scenario's levels, n seeds from the first (0 by
+  default; `--first-seed`, so that a design is checked on seeds its search never saw).
 A diverged run is a result (row with diverged = true), never a crash.
 
 `jointsim evaluate` runs the cases in a pool of long-lived worker processes (io/workers.py; one per
@@ -109,8 +110,8 @@ def corner_factors(label: str) -> dict[str, float]:
 
 def build_matrix(controllers: Sequence[str], joints: Sequence[str], rates: Sequence[float],
                  delays: Sequence[int], conditions: Sequence[str], n_corners: int,
-                 n_seeds: int) -> list[Case]:
-    """Every case, in table order."""
+                 n_seeds: int, first_seed: int = 0) -> list[Case]:
+    """Every case, in table order; the noise condition's seeds are first_seed onwards."""
     cases = []
     for name, joint, rate, delay in itertools.product(controllers, joints, rates, delays):
         for condition in conditions:
@@ -119,7 +120,7 @@ def build_matrix(controllers: Sequence[str], joints: Sequence[str], rates: Seque
             elif condition == "model_error":
                 labels = [corner_label(c) for c in CORNERS[:n_corners]]
             else:
-                labels = [f"seed {s}" for s in range(n_seeds)]
+                labels = [f"seed {s}" for s in range(first_seed, first_seed + n_seeds)]
             cases += [Case(name, joint, rate, delay, condition, label) for label in labels]
     return cases
 
@@ -527,17 +528,26 @@ def check_evaluation_folder(out: Path) -> None:
 
 
 def _matrix_options(args: argparse.Namespace, base: Scenario) -> list[Any]:
-    """[controllers, joints, rates, delays, conditions, corners, seeds], validated."""
+    """[controllers, joints, rates, delays, conditions, corners, seeds, first seed],
+    validated."""
     controllers = _names(args.controllers, list(CONTROLLERS), "--controllers")
     joints = _names(args.joints, ("hard", "soft", "stiffest", "custom"), "--joints")
     conditions = _names(args.conditions, CONDITIONS, "--conditions")
     rates = parse_rates(args.rates)
     delays = [base.run.delay_samples] if args.delays is None else parse_delays(args.delays)
-    if not 0 <= args.corners <= len(CORNERS) or args.seeds < 0 or \
+    if not 0 <= args.corners <= len(CORNERS) or args.seeds < 0 or args.first_seed < 0 or \
             (args.workers is not None and args.workers < 1):
         raise ScenarioError(f"--corners must be in [0, {len(CORNERS)}], --seeds >= 0, "
-                            f"--workers >= 1")
-    return [controllers, joints, rates, delays, conditions, args.corners, args.seeds]
+                            f"--first-seed >= 0, --workers >= 1")
+    return [controllers, joints, rates, delays, conditions, args.corners, args.seeds,
+            args.first_seed]
+
+
+def _recorded_options(options: list[Any], torque_step: bool) -> list[Any]:
+    """The options configuration.json records; the first seed only where it is not 0, as
+    folders written before --first-seed existed recorded none and must still resume."""
+    *matrix, first_seed = options
+    return matrix + [torque_step] + ([first_seed] if first_seed else [])
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -556,7 +566,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     check_evaluation_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_configuration(out, {"scenario": resolved_toml(base), "cases": len(cases),
-                               "options": options + [args.torque_step]})
+                               "options": _recorded_options(options, args.torque_step)})
     workers = min(args.workers or default_workers(), len(cases))
     print(f"jointsim evaluate: {len(cases)} runs into {out} on {workers} worker process"
           f"{'es' if workers > 1 else ''}, engine {base.run.engine}", flush=True)
