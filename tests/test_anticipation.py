@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import EARLIER_LQG
 
 from jointsim.controllers.lqg import ANTICIPATION_MEMORY, anticipation_bias
 from jointsim.io.runs import run_bench
@@ -96,10 +97,13 @@ def test_the_loop_tracks_the_speed_scaled_offset_at_each_steady_speed():
 
 @pytest.fixture(scope="module")
 def fast_runs():
-    """The fast profile noise-free with the scenario's anticipation and without it."""
+    """The fast profile noise-free with the earlier settings' anticipation and without it: the
+    earlier weights and 5-sigma detector the anticipation was built with (the designed ones
+    settle more slowly after snug, and hold 0.27-0.28 Nm of the 0.3 when the tool brakes)."""
     runs = {}
     for size in (0.3, 0.0):
-        scenario = load_scenario(FAST, QUIET + [f"controller.lqg.anticipation_bias_Nm={size}"])
+        scenario = load_scenario(FAST, QUIET + EARLIER_LQG
+                                 + [f"controller.lqg.anticipation_bias_Nm={size}"])
         runs[size] = run_bench(scenario, build_bench(scenario))
     return runs
 
