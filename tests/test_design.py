@@ -433,7 +433,7 @@ def test_the_report_warns_of_a_design_no_better_than_its_start_on_held_out_seeds
 
 
 def test_the_shipped_10khz_scenario_meets_r0_more_often_than_the_20khz_detector_settings():
-    """two_stage_hard_10k sets lqg's tool-jump detector for 10 kHz with the delay (4 sigma,
+    """two_stage_hard_10k sets lqg's tool-jump detector for 10 kHz with the delay (4.8 sigma,
     the whole first estimate): on 20 noise seeds no design saw it meets R0 in more runs than
     the same scenario with the defaults (5 sigma, half), and R1 in no fewer, both without the
     scenario's braking anticipation."""
