@@ -585,9 +585,11 @@ def cmd_design(args: argparse.Namespace) -> int:
     problem, corner_rows = build_problem(source, user, args.seeds, args.corners, start,
                                          searched, say, profiles, name, args.objective,
                                          args.statistic, args.max_saturation, timings)
-    probe_timing = timing_label(probe.run.control_rate_Hz, probe.run.delay_samples)
-    if len(problem.timings) > 1:
-        say(f"  timings: {', '.join([probe_timing, *problem.timings[1:]])} (the first is the "
+    # The report names the scenario's own timing, which the problem keys as "".
+    timing_names = [timing_label(probe.run.control_rate_Hz, probe.run.delay_samples),
+                    *problem.timings[1:]]
+    if len(timing_names) > 1:
+        say(f"  timings: {', '.join(timing_names)} (the first is the "
             f"written scenario's)")
     engine = problem.scenarios["scenario"].run.engine
     kept = [f"{key} {'unset' if getattr(start, key) is None else getattr(start, key)}"
@@ -640,7 +642,7 @@ def cmd_design(args: argparse.Namespace) -> int:
               "statistic": STATISTICS[args.statistic], "max_saturation": args.max_saturation,
               "searched": list(searched),
               "profiles": {k: list(PROFILES[k]) for k in problem.profiles},
-              "timings": [probe_timing, *problem.timings[1:]],
+              "timings": timing_names,
               "start": to_mapping(start), "designed": to_mapping(best),
               "corners_with_start": corner_rows, "start_rows": start_rows,
               "designed_rows": best_rows, "worst_start_Nm": worst(start_rows),
