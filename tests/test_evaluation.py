@@ -11,6 +11,7 @@ import pytest
 from jointsim.cli import main
 from jointsim.io.runs import run_scenario
 from jointsim.io.scenario import load_scenario
+from jointsim.results.metrics import pass_rate_lower_bound
 from jointsim.studies.evaluation import (
     CORNERS,
     Case,
@@ -132,7 +133,11 @@ def test_noise_seeds_from_a_first_seed_are_those_runs_and_another_first_seed_is_
     alone = run_scenario(load_scenario(None, SHORT + ["run.seed=2001"])).metrics
     assert rows["seed 2001"]["max_torque_error_after_snug_Nm"] == \
         alone["max_torque_error_after_snug_Nm"]
-    assert "R1" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    passes = [sum(r[f"{req}_pass"] for r in rows.values()) for req in ("R0", "R1")]
+    assert f"({passes[0]} and {passes[1]} of 2 seeds)" in printed
+    summary = json.loads((out / "evaluate.json").read_text())["worst"][0]
+    assert summary["R1_pass_rate_lower_bound"] == pass_rate_lower_bound(passes[1], 2)
     # The same folder with other seeds would mix two evaluations.
     assert evaluate(out, *noise_only) == 2
     assert "different scenario or options" in capsys.readouterr().err

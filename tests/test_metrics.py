@@ -7,7 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from jointsim.results.metrics import compute_metrics, worst_error_from_snug_ms
+from jointsim.results.metrics import (
+    compute_metrics,
+    pass_rate_lower_bound,
+    worst_error_from_snug_ms,
+)
 from jointsim.results.trace import Trace
 from jointsim.tools.profile import SpeedProfile
 
@@ -90,3 +94,28 @@ def test_the_worst_errors_are_placed_where_a_plain_loop_finds_them():
     assert m["max_torque_error_after_snug_at_s"] == after
     assert worst_error_from_snug_ms(m, "before") == pytest.approx(1e3 * (before - SNUG_S))
     assert math.isnan(worst_error_from_snug_ms({"max_torque_error_after_snug_Nm": 0.1}, "after"))
+
+
+def test_pass_rate_bound_is_the_rate_at_which_so_many_passes_are_unlikely():
+    from scipy.stats import binom
+
+    # Every seed passing: the rate whose n-th power is 5 %.
+    for runs in (5, 400):
+        assert pass_rate_lower_bound(runs, runs) == pytest.approx(0.05 ** (1 / runs), rel=1e-12)
+    # Some failing: at the bound, `passes` or more happen 5 % of the time, and more often at
+    # any higher rate.
+    for passes, runs in ((386, 400), (3, 10), (1, 2)):
+        bound = pass_rate_lower_bound(passes, runs)
+        assert binom.sf(passes - 1, runs, bound) == pytest.approx(0.05, rel=1e-9)
+        assert binom.sf(passes - 1, runs, bound + 1e-3) > 0.05
+    assert pass_rate_lower_bound(0, 7) == 0.0
+    with pytest.raises(ValueError, match="passes must be in"):
+        pass_rate_lower_bound(5, 4)
+
+
+def test_pass_rate_bound_covers_the_true_rate_in_at_least_95_percent_of_campaigns():
+    rng = np.random.default_rng(7)
+    true_rate, runs = 0.97, 100
+    campaigns = rng.binomial(runs, true_rate, size=2000)
+    covered = np.mean([pass_rate_lower_bound(int(k), runs) <= true_rate for k in campaigns])
+    assert covered >= 0.95

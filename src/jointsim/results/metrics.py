@@ -133,3 +133,22 @@ def compute_metrics(trace: Trace, profile: SpeedProfile | ToolWindows, final_tar
 def profile_times(profile: SpeedProfile) -> dict[str, float]:
     """Segment durations as `profile_<segment>_s`; dt2, dt4, dt8 are the solved plateaus."""
     return {f"profile_{s.name.replace(' ', '_')}_s": s.duration_s for s in profile.segments}
+
+
+PASS_RATE_CONFIDENCE = 0.95
+
+
+def pass_rate_lower_bound(passes: int, runs: int, confidence: float = PASS_RATE_CONFIDENCE
+                          ) -> float:
+    """The smallest share of tightenings meeting a limit that `passes` of `runs` independent
+    noise seeds support at `confidence` (one-sided Clopper-Pearson): the rate p at which
+    seeing `passes` or more would happen only 1 - confidence of the time. 0 for no passes;
+    (1 - confidence)^(1/runs) when every seed passes, so 5 seeds say little (>= 54.9 %) and
+    400 seeds say >= 99.25 %."""
+    if not 0 <= passes <= runs or runs == 0:
+        raise ValueError(f"passes must be in [0, runs] and runs > 0, got {passes} of {runs}")
+    if passes == 0:
+        return 0.0
+    from scipy.stats import beta  # only here: scipy.stats costs a fraction of a second
+
+    return float(beta.ppf(1.0 - confidence, passes, runs - passes + 1))

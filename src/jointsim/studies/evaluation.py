@@ -47,9 +47,11 @@ from jointsim.io.scenario import (
 )
 from jointsim.joints.laws import CONSTANT
 from jointsim.results.metrics import (
+    PASS_RATE_CONFIDENCE,
     R0_FRACTION,
     R1_FRACTION,
     R2_LIMIT_DEG,
+    pass_rate_lower_bound,
     worst_error_from_snug_ms,
 )
 from jointsim.storage import json_safe
@@ -270,6 +272,10 @@ def worst_cases(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                         "R1_passes": sum(bool(r["R1_pass"]) for r in members),
                         "R2_passes": sum(bool(r["R2_pass"]) for r in members),
                         **{k: worst[k] for k in worst if k not in ROW_KEYS[:5] and k != "key"}})
+        entry = summary[-1]
+        for req in ("R0", "R1"):
+            entry[f"{req}_pass_rate_lower_bound"] = pass_rate_lower_bound(
+                entry[f"{req}_passes"], entry["runs"])
     return summary
 
 
@@ -314,6 +320,21 @@ def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> 
             f"  {s['case']}{'' if s['status'] == 'completed' else ' (' + s['status'] + ')'}"
             f"{_where(s)}")
     return "\n".join(lines)
+
+
+def noise_confidence(summary: Sequence[dict[str, Any]]) -> str:
+    """For each noise group, the share of tightenings meeting R0 and R1 that its seeds
+    support (`metrics.pass_rate_lower_bound`); '' without a noise group."""
+    lines = [f"{s['controller']:<11}{s['joint']:<6}{s['rate_hz'] / 1e3:>5g}{s['delay_samples']:>4}"
+             f"  R0 >= {100 * s['R0_pass_rate_lower_bound']:.1f} %, R1 >= "
+             f"{100 * s['R1_pass_rate_lower_bound']:.1f} % ({s['R0_passes']} and "
+             f"{s['R1_passes']} of {s['runs']} seeds)"
+             for s in summary if s["condition"] == "noise"]
+    if not lines:
+        return ""
+    return "\n".join([f"Noise seeds: the share of tightenings meeting R0 and R1 that the seeds "
+                      f"support at {100 * PASS_RATE_CONFIDENCE:g} % confidence (one-sided "
+                      f"Clopper-Pearson; 5 seeds that all pass say >= 54.9 %)", *lines])
 
 
 def ranking(summary: Sequence[dict[str, Any]]) -> str:
@@ -587,6 +608,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     summary = worst_cases(rows)
     paths = write_results(rows, summary, steps, out)
     print(results_table(summary, base.joint.final_target_Nm))
+    if confidence := noise_confidence(summary):
+        print(confidence)
     print(ranking(summary))
     if steps:
         print(step_table(steps))
