@@ -57,6 +57,9 @@ def test_reduced_matrix_writes_every_row_and_resumes_without_redoing(tmp_path, c
                 "peak_voltage_V", "voltage_saturation_fraction", "peak_current_A"):
         assert key in header
     assert {r["condition"] for r in document["rows"]} == {"nominal", "model_error", "noise"}
+    # Only noise seeds are a sample of tightenings that supports a pass rate.
+    rated = {w["condition"] for w in document["worst"] if "R1_pass_rate_lower_bound" in w}
+    assert rated == {"noise"}
     # Rows differ in their controller's own keys: lqg's motor fit is a column, empty for pid.
     with open(out / "evaluate.csv", newline="") as fh:
         fits = {(row["controller"], row["identification"]) for row in csv.DictReader(fh)}

@@ -255,8 +255,9 @@ def _largest(rows: Sequence[dict[str, Any]], key: str) -> float:
 
 
 def worst_cases(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per (controller, joint, rate, delay, condition): the worst run, with counts, and the
-    group's largest error before snug (R0: the worst run is chosen by the error after snug)."""
+    """Per (controller, joint, rate, delay, condition): the worst run, with counts, the
+    group's largest error before snug (R0: the worst run is chosen by the error after snug)
+    and, for noise seeds, the pass rates they support (`metrics.pass_rate_lower_bound`)."""
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for row in rows:
         key = tuple(row[k] for k in ROW_KEYS[:5])
@@ -273,9 +274,10 @@ def worst_cases(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                         "R2_passes": sum(bool(r["R2_pass"]) for r in members),
                         **{k: worst[k] for k in worst if k not in ROW_KEYS[:5] and k != "key"}})
         entry = summary[-1]
-        for req in ("R0", "R1"):
-            entry[f"{req}_pass_rate_lower_bound"] = pass_rate_lower_bound(
-                entry[f"{req}_passes"], entry["runs"])
+        if entry["condition"] == "noise":  # seeds sample the noise; corners sample nothing
+            for req in ("R0", "R1"):
+                entry[f"{req}_pass_rate_lower_bound"] = pass_rate_lower_bound(
+                    entry[f"{req}_passes"], entry["runs"])
     return summary
 
 
