@@ -265,19 +265,18 @@ def worst_cases(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     summary = []
     for key, members in groups.items():
         worst = max(members, key=_badness)
-        summary.append({**dict(zip(ROW_KEYS[:5], key, strict=True)), "runs": len(members),
-                        "diverged_runs": sum(bool(r["diverged"]) for r in members),
-                        "R0_passes": sum(bool(r.get("R0_pass")) for r in members),
-                        "max_error_before_snug_Nm": _largest(
-                            members, "max_torque_error_before_snug_Nm"),
-                        "R1_passes": sum(bool(r["R1_pass"]) for r in members),
-                        "R2_passes": sum(bool(r["R2_pass"]) for r in members),
-                        **{k: worst[k] for k in worst if k not in ROW_KEYS[:5] and k != "key"}})
-        entry = summary[-1]
+        entry = {**dict(zip(ROW_KEYS[:5], key, strict=True)), "runs": len(members),
+                 "diverged_runs": sum(bool(r["diverged"]) for r in members),
+                 "R0_passes": sum(bool(r.get("R0_pass")) for r in members),
+                 "max_error_before_snug_Nm": _largest(members, "max_torque_error_before_snug_Nm"),
+                 "R1_passes": sum(bool(r["R1_pass"]) for r in members),
+                 "R2_passes": sum(bool(r["R2_pass"]) for r in members),
+                 **{k: worst[k] for k in worst if k not in ROW_KEYS[:5] and k != "key"}}
         if entry["condition"] == "noise":  # seeds sample the noise; corners sample nothing
             for req in ("R0", "R1"):
                 entry[f"{req}_pass_rate_lower_bound"] = pass_rate_lower_bound(
                     entry[f"{req}_passes"], entry["runs"])
+        summary.append(entry)
     return summary
 
 
@@ -295,6 +294,12 @@ def _where(row: dict[str, Any]) -> str:
     return f" at {ms:+.2f} ms" if math.isfinite(ms) else ""
 
 
+def _group_columns(s: dict[str, Any]) -> str:
+    """The group's controller, joint, rate (kHz) and delay, as the tables' first columns."""
+    return (f"{s['controller']:<11}{s['joint']:<6}{s['rate_hz'] / 1e3:>5g}"
+            f"{s['delay_samples']:>4}")
+
+
 def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> str:
     """The terminal table: the worst case of each group, like a results chapter."""
     head = (f"{'controller':<11}{'joint':<6}{'kHz':>5}{'dly':>4} {'condition':<12}{'runs':>5}"
@@ -308,8 +313,8 @@ def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> 
     for s in summary:
         n = s["runs"]
         lines.append(
-            f"{s['controller']:<11}{s['joint']:<6}{s['rate_hz'] / 1e3:>5g}{s['delay_samples']:>4} "
-            f"{s['condition']:<12}{n:>5}{_fmt(s['max_error_before_snug_Nm'], '9.3f')}"
+            f"{_group_columns(s)} {s['condition']:<12}{n:>5}"
+            f"{_fmt(s['max_error_before_snug_Nm'], '9.3f')}"
             f"{_fmt(s['max_torque_error_after_snug_Nm'], '9.3f')}"
             f"{_fmt(s['max_torque_error_pct'], '7.2f')}"
             f"{_fmt(s['rms_torque_error_after_snug_Nm'], '7.3f')}"
@@ -327,8 +332,7 @@ def results_table(summary: Sequence[dict[str, Any]], final_target_Nm: float) -> 
 def noise_confidence(summary: Sequence[dict[str, Any]]) -> str:
     """For each noise group, the share of tightenings meeting R0 and R1 that its seeds
     support (`metrics.pass_rate_lower_bound`); '' without a noise group."""
-    lines = [f"{s['controller']:<11}{s['joint']:<6}{s['rate_hz'] / 1e3:>5g}{s['delay_samples']:>4}"
-             f"  R0 >= {100 * s['R0_pass_rate_lower_bound']:.1f} %, R1 >= "
+    lines = [f"{_group_columns(s)}  R0 >= {100 * s['R0_pass_rate_lower_bound']:.1f} %, R1 >= "
              f"{100 * s['R1_pass_rate_lower_bound']:.1f} % ({s['R0_passes']} and "
              f"{s['R1_passes']} of {s['runs']} seeds)"
              for s in summary if s["condition"] == "noise"]
@@ -336,7 +340,8 @@ def noise_confidence(summary: Sequence[dict[str, Any]]) -> str:
         return ""
     return "\n".join([f"Noise seeds: the share of tightenings meeting R0 and R1 that the seeds "
                       f"support at {100 * PASS_RATE_CONFIDENCE:g} % confidence (one-sided "
-                      f"Clopper-Pearson; 5 seeds that all pass say >= 54.9 %)", *lines])
+                      f"Clopper-Pearson; 5 seeds that all pass say >= "
+                      f"{100 * pass_rate_lower_bound(5, 5):.1f} %)", *lines])
 
 
 def ranking(summary: Sequence[dict[str, Any]]) -> str:
